@@ -1,0 +1,125 @@
+//! Argument parsing and dispatch: one file per subcommand, shared option groups flattened in.
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use videovla::device::{parse_dtype, DeviceSpec};
+
+mod component;
+mod config;
+mod inspect;
+
+/// VideoVLA in Rust: a robot policy made from the CogVideoX-5B video diffusion transformer.
+///
+/// Given a camera image and an instruction, one diffusion transformer jointly denoises a chunk of
+/// future 7-D robot actions and the video latents of the future it imagines.
+#[derive(Parser, Debug)]
+#[command(
+    name = "videovla",
+    version,
+    about,
+    long_about,
+    propagate_version = true
+)]
+pub struct Cli {
+    #[command(flatten)]
+    pub global: GlobalOpts,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Options every subcommand accepts.
+#[derive(Args, Debug, Clone)]
+pub struct GlobalOpts {
+    /// Compute device: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, global = true, default_value = "cpu", env = "VIDEOVLA_DEVICE")]
+    pub device: String,
+    /// Weight/compute dtype: f32, bf16 or f16 (default: f32 on CPU, bf16 on CUDA).
+    #[arg(long, global = true)]
+    pub dtype: Option<String>,
+    /// More log output (-v debug, -vv trace). RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    /// Only errors; no progress bars.
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
+}
+
+/// A resolved device and dtype.
+#[allow(dead_code)]
+pub struct Runtime {
+    pub spec: DeviceSpec,
+    pub device: candle_core::Device,
+    pub dtype: candle_core::DType,
+    pub quiet: bool,
+}
+
+impl GlobalOpts {
+    /// Opens the requested device and picks the dtype.
+    #[allow(dead_code)]
+    pub fn runtime(&self) -> Result<Runtime> {
+        let spec: DeviceSpec = self.device.parse()?;
+        let dtype = match &self.dtype {
+            Some(d) => parse_dtype(d)?,
+            None => spec.default_dtype(),
+        };
+        let device = spec.open()?;
+        Ok(Runtime {
+            spec,
+            device,
+            dtype,
+            quiet: self.quiet,
+        })
+    }
+}
+
+/// `--config NAME|PATH` plus `--set key=value` overrides.
+#[derive(Args, Debug, Clone)]
+pub struct ConfigOpts {
+    /// A preset name (tiny, videovla-5b), a JSON file, or a checkpoint directory with config.json.
+    #[arg(long, short = 'c', default_value = "videovla-5b")]
+    pub config: String,
+    /// Override a field, e.g. `--set model.num_layers=4` (repeatable; value parsed as JSON).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl ConfigOpts {
+    pub fn load(&self) -> Result<videovla::config::Config> {
+        Ok(videovla::config::Config::load(&self.config, &self.set)?)
+    }
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Show what a checkpoint holds: format, tensor count, parameters, dtypes (and every tensor).
+    Inspect(inspect::InspectArgs),
+    /// Print a resolved, validated config (a preset or file plus --set overrides) as JSON.
+    Config(config::ConfigArgs),
+    /// Run one network (VAE, T5, transformer) on tensors from a safetensors file.
+    Component(component::ComponentArgs),
+}
+
+/// Logging to stderr: RUST_LOG wins, else -q/-v pick the level.
+pub fn init_logging(g: &GlobalOpts) {
+    let default = match (g.quiet, g.verbose) {
+        (true, _) => "error",
+        (false, 0) => "info",
+        (false, 1) => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Inspect(a) => inspect::run(&cli.global, a),
+        Command::Config(a) => config::run(&cli.global, a),
+        Command::Component(a) => component::run(&cli.global, a),
+    }
+}

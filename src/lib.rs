@@ -1,0 +1,13 @@
+//! videovla: VideoVLA (a robot policy built from the CogVideoX-5B video diffusion transformer
+//! extended with action tokens) on candle.
+//!
+//! The library holds models, diffusion, data and training code; it never touches clap, the CLI
+//! or the network. The `videovla` binary (`src/main.rs`, `src/cli/`) is the user-facing edge.
+
+pub mod checkpoint;
+pub mod config;
+pub mod device;
+pub mod error;
+pub mod models;
+
+pub use error::{Error, Result};

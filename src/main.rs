@@ -1,0 +1,19 @@
+//! The `videovla` command line. Library code lives in `videovla::*`; this binary only parses
+//! arguments, sets up logging and the device, and reports errors on one line.
+
+mod cli;
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let args = cli::Cli::parse();
+    cli::init_logging(&args.global);
+    match cli::run(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // `{:#}` joins the context chain on one line: "inspect x: x.safetensors: truncated ...".
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

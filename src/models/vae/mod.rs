@@ -1,0 +1,1 @@
+//! CogVideoX 3D causal VAE (diffusers `AutoencoderKLCogVideoX`).
