@@ -357,8 +357,11 @@ fn set_path(doc: &mut serde_json::Value, assignment: &str) -> Result<()> {
         if !obj.contains_key(*part) {
             let mut keys: Vec<_> = obj.keys().cloned().collect();
             keys.sort();
+            let hint = crate::util::did_you_mean(part, keys.iter().map(String::as_str))
+                .map(|k| format!("did you mean `{k}`? "))
+                .unwrap_or_default();
             return Err(Error::msg(format!(
-                "--set `{path}`: unknown key `{part}` (known here: {})",
+                "--set `{path}`: unknown key `{part}` ({hint}known here: {})",
                 keys.join(", ")
             )));
         }

@@ -9,5 +9,6 @@ pub mod config;
 pub mod device;
 pub mod error;
 pub mod models;
+pub mod util;
 
 pub use error::{Error, Result};

@@ -125,7 +125,7 @@ fn print_text(i: &Inspection, tensors: bool, indent: &str) {
 }
 
 pub fn run(_g: &GlobalOpts, a: InspectArgs) -> Result<()> {
-    let i = inspect(&a.path).with_context(|| format!("inspect {}", a.path.display()))?;
+    let i = inspect(&a.path).context("inspect")?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&to_json(&i, a.tensors))?);
     } else {
