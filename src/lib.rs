@@ -10,5 +10,6 @@ pub mod device;
 pub mod error;
 pub mod models;
 pub mod util;
+pub mod video;
 
 pub use error::{Error, Result};
