@@ -6,9 +6,12 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod data;
 pub mod device;
+pub mod diffusion;
 pub mod error;
 pub mod models;
+pub mod pipeline;
 pub mod util;
 pub mod video;
 

@@ -1,0 +1,304 @@
+//! End-to-end inference: instruction + observation image -> action chunk (and imagined video).
+//!
+//! Memory plan, as the released `sample_video_action.py` orders it: T5 encodes the instructions
+//! first and is dropped (or the embedding comes from the cache); the VAE encodes the observation;
+//! the DiT (mmap'd/loaded in the chosen dtype) samples; the VAE decoder runs only for `imagine`.
+
+pub mod bundle;
+pub mod observation;
+
+pub use bundle::{resolve_source, Bundle, BundleOverrides, Component, DitWeights};
+pub use observation::{load_observation, observation_tensor};
+
+/// The robot id the released `sample_video_action.py` passes (it uses `action_dim`, 7).
+pub const RELEASED_ROBOT_ID: u32 = 7;
+
+use crate::diffusion::{
+    build_sampler, Branches, Denoiser, ModelInput, NoiseSource, Prediction, SampleShape, SamplerOverrides,
+};
+use crate::models::t5::{encode_instructions, EmbeddingCache, EncodeOptions, T5Tokenizer};
+use crate::models::transformer::{DitInputs, RopeTables, Transformer};
+use crate::models::vae::AutoencoderKLCogVideoX;
+use crate::{Error, Result};
+use candle_core::{DType, Device, Tensor};
+use std::time::Instant;
+
+/// The DiT with its conditioning bound: what the samplers drive.
+pub struct DitDenoiser<'a> {
+    pub dit: &'a Transformer,
+    /// `[B, L, D]` conditional text embedding.
+    pub text: Tensor,
+    /// `[B, F, C, H, W]` image latents (frame 0 = scaled observation latent, rest zeros).
+    pub image_latents: Tensor,
+    /// `[B]` robot ids.
+    pub robot_ids: Tensor,
+    pub rope: Option<RopeTables>,
+    /// Model calls made so far (for timing reports).
+    pub calls: usize,
+}
+
+impl DitDenoiser<'_> {
+    fn forward(&self, video: &Tensor, actions: &Tensor, t: usize, text: &Tensor, image: &Tensor, ids: &Tensor) -> Result<Prediction> {
+        let dt = self.dit.dtype();
+        let b = video.dim(0)?;
+        let timestep = Tensor::full(t as f32, b, video.device())?;
+        let video_in = video.to_dtype(dt)?;
+        let actions_in = actions.to_dtype(dt)?;
+        let image_in = image.to_dtype(dt)?;
+        let text_in = text.to_dtype(dt)?;
+        let out = self.dit.forward(&DitInputs {
+            hidden_states: &video_in,
+            image_latents: Some(&image_in),
+            encoder_hidden_states: &text_in,
+            timestep: &timestep,
+            actions: Some(&actions_in),
+            robot_ids: Some(ids),
+            rope: self.rope.as_ref(),
+        })?;
+        let action = out
+            .action
+            .ok_or_else(|| Error::msg("the transformer has no action head (num_action_tokens = 0): not a VideoVLA checkpoint"))?;
+        Ok(Prediction { video: out.video.to_dtype(DType::F32)?, actions: action.to_dtype(DType::F32)? })
+    }
+}
+
+impl Denoiser for DitDenoiser<'_> {
+    fn predict_v(&mut self, input: &ModelInput) -> Result<Prediction> {
+        if input.video_timestep != input.action_timestep {
+            return Err(Error::msg(format!(
+                "the VideoVLA DiT takes one timestep for video and actions; got video t={} and action t={}",
+                input.video_timestep, input.action_timestep
+            )));
+        }
+        self.calls += 1;
+        let t = input.video_timestep;
+        match input.branches {
+            Branches::Cond => self.forward(input.video, input.actions, t, &self.text, &self.image_latents, &self.robot_ids),
+            Branches::UncondCond => {
+                // Released CFG batch: [uncond (zero text), cond], same image/actions/robot id.
+                let two = |x: &Tensor| Tensor::cat(&[x, x], 0);
+                let text = Tensor::cat(&[&self.text.zeros_like()?, &self.text], 0)?;
+                self.forward(
+                    &two(input.video)?,
+                    &two(input.actions)?,
+                    t,
+                    &text,
+                    &two(&self.image_latents)?,
+                    &two(&self.robot_ids)?,
+                )
+            }
+        }
+    }
+}
+
+/// One observation + instruction.
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub image: crate::data::image::Rgb8,
+    pub instruction: String,
+}
+
+/// Everything `predict` needs beyond the requests.
+#[derive(Debug, Clone)]
+pub struct PredictOptions {
+    pub sampler: SamplerOverrides,
+    pub seed: u64,
+    pub robot_id: u32,
+    /// Latent frames to imagine (including the observation frame); None = the config's.
+    pub latent_frames: Option<usize>,
+    pub dtype: DType,
+    pub device: Device,
+    pub text_cache: Option<std::path::PathBuf>,
+    /// Keep the VAE loaded and decode the predicted latents (imagine).
+    pub decode: bool,
+    pub progress: bool,
+    /// Replaces every random draw (for parity tests against recorded reference runs).
+    pub noise: Option<InjectedNoise>,
+}
+
+/// Recorded draws: the observation posterior noise and the sampler's draws in order.
+#[derive(Debug, Clone)]
+pub struct InjectedNoise {
+    /// `[B, C, 1, h, w]` standard normal for `mean + std * eps`.
+    pub observation: Tensor,
+    /// Initial video, initial actions, then the per-step draws (see `Sampler::plan`).
+    pub sampler: Vec<Tensor>,
+}
+
+/// Wall-clock time per stage, in milliseconds.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Timing {
+    pub text: f64,
+    pub vae_encode: f64,
+    pub denoise: f64,
+    pub vae_decode: f64,
+    pub total: f64,
+}
+
+/// Output of one batched `predict`.
+pub struct PredictOutput {
+    /// `[B, K, action_dim]` raw (normalised) actions, as the model outputs them.
+    pub raw_actions: Tensor,
+    /// `[B, F, C, h, w]` predicted video latents (scaled, as the DiT sees them).
+    pub latents: Tensor,
+    /// `[B, 3, T, H, W]` decoded frames in [-1, 1] when `decode` was set.
+    pub video: Option<Tensor>,
+    pub timing: Timing,
+    pub model_calls: usize,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Stage 1: tokenizes and encodes the instructions (`[B, L, D]`); T5 is loaded only on cache
+/// misses and dropped before this returns.
+pub fn encode_text(bundle: &Bundle, texts: &[&str], dtype: DType, dev: &Device, cache: Option<&std::path::Path>) -> Result<Tensor> {
+    let tokenizer = T5Tokenizer::from_path(&bundle.tokenizer)?;
+    let cache = cache.map(EmbeddingCache::open).transpose()?;
+    let encoded = encode_instructions(
+        &tokenizer,
+        texts,
+        &EncodeOptions {
+            model_dir: &bundle.text_encoder,
+            dtype,
+            device: dev,
+            max_length: bundle.config.text.max_length,
+            batch_size: texts.len(),
+            cache: cache.as_ref(),
+            model_id: None,
+        },
+    )?;
+    Ok(encoded.embeddings)
+}
+
+/// Stage 2: `[B, 3, 1, H, W]` observations in [-1, 1] at the model resolution.
+pub fn observations(bundle: &Bundle, requests: &[Request], dev: &Device) -> Result<Tensor> {
+    let (h, w) = bundle.config.image_size();
+    let obs = requests.iter().map(|r| observation_tensor(&r.image, h, w, dev)).collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&obs, 0)?)
+}
+
+/// Stage 2b: the image condition `[B, F, C, h, w]`: frame 0 = scaling x posterior sample of the
+/// observation (as the released `encode_first_stage`), the other frames zeros.
+pub fn image_latents(
+    vae: &AutoencoderKLCogVideoX,
+    obs: &Tensor,
+    scaling_factor: f64,
+    frames: usize,
+    noise: Option<&Tensor>,
+    seed: u64,
+) -> Result<Tensor> {
+    let posterior = vae.encode(&obs.to_dtype(vae.dtype())?)?;
+    let z0 = match noise {
+        Some(n) => posterior.sample_with_noise(&n.to_dtype(posterior.mode().dtype())?)?,
+        None => posterior.sample(seed ^ OBS_NOISE_SALT)?,
+    };
+    let z0 = (z0.to_dtype(DType::F32)? * scaling_factor)?.permute((0, 2, 1, 3, 4))?; // B,1,C,h,w
+    let (b, _, c, lh, lw) = z0.dims5()?;
+    if frames > 1 {
+        Ok(Tensor::cat(&[&z0, &Tensor::zeros((b, frames - 1, c, lh, lw), DType::F32, z0.device())?], 1)?)
+    } else {
+        Ok(z0)
+    }
+}
+
+/// Stage 3: joint denoising of video latents and actions.
+pub fn denoise(
+    bundle: &Bundle,
+    dit: &Transformer,
+    text: Tensor,
+    image_latents: Tensor,
+    opts: &PredictOptions,
+) -> Result<(crate::diffusion::SampleOutput, usize)> {
+    let cfg = &bundle.config;
+    let (b, frames, c, lh, lw) = image_latents.dims5()?;
+    let dev = image_latents.device().clone();
+    let sampler = build_sampler(&cfg.diffusion, &opts.sampler)?;
+    let robot_ids = Tensor::full(opts.robot_id, b, &dev)?;
+    let rope = if dit.config().use_rotary_positional_embeddings { Some(dit.rope_tables(frames, lh, lw)?) } else { None };
+    let mut den = DitDenoiser { dit, text, image_latents, robot_ids, rope, calls: 0 };
+    let shape = SampleShape {
+        video: vec![b, frames, c, lh, lw],
+        actions: vec![b, cfg.model.num_action_tokens, cfg.model.action_dim],
+        device: dev,
+    };
+    let mut noise = match &opts.noise {
+        Some(n) => NoiseSource::injected(n.sampler.iter().cloned()),
+        None => NoiseSource::seeded(opts.seed),
+    };
+    let out = sampler.sample(&mut den, &shape, &mut noise, false)?;
+    Ok((out, den.calls))
+}
+
+/// Runs the whole pipeline on a batch of requests.
+pub fn predict(bundle: &Bundle, requests: &[Request], opts: &PredictOptions) -> Result<PredictOutput> {
+    if requests.is_empty() {
+        return Err(Error::msg("predict: no requests"));
+    }
+    let cfg = &bundle.config;
+    let t_total = Instant::now();
+    let dev = &opts.device;
+
+    let t0 = Instant::now();
+    let texts: Vec<&str> = requests.iter().map(|r| r.instruction.as_str()).collect();
+    let text = encode_text(bundle, &texts, opts.dtype, dev, opts.text_cache.as_deref())?;
+    let text_ms = ms(t0);
+
+    let t0 = Instant::now();
+    let vae = AutoencoderKLCogVideoX::load(&bundle.vae, vae_dtype(opts.dtype, dev), dev)?;
+    let obs = observations(bundle, requests, dev)?;
+    let frames = opts.latent_frames.unwrap_or_else(|| cfg.model.latent_frames());
+    let noise = opts.noise.as_ref().map(|n| &n.observation);
+    let image = image_latents(&vae, &obs, cfg.vae.scaling_factor, frames, noise, opts.seed)?;
+    let vae = if opts.decode { Some(vae) } else { None };
+    let vae_encode_ms = ms(t0);
+
+    let t0 = Instant::now();
+    let dit = load_dit(bundle, opts.dtype, dev)?;
+    let (out, model_calls) = denoise(bundle, &dit, text, image, opts)?;
+    drop(dit);
+    let denoise_ms = ms(t0);
+
+    // Imagine: decode the latents (the VAE batches latent frames as the released code does).
+    let t0 = Instant::now();
+    let video = match vae {
+        Some(vae) => {
+            let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?.to_dtype(vae.dtype())?;
+            Some(vae.decode(&z)?.to_dtype(DType::F32)?)
+        }
+        None => None,
+    };
+    let vae_decode_ms = if video.is_some() { ms(t0) } else { 0.0 };
+    Ok(PredictOutput {
+        raw_actions: out.actions,
+        latents: out.video,
+        video,
+        timing: Timing { text: text_ms, vae_encode: vae_encode_ms, denoise: denoise_ms, vae_decode: vae_decode_ms, total: ms(t_total) },
+        model_calls,
+    })
+}
+
+/// Seed salt for the observation posterior sample, so it differs from the sampler's stream.
+const OBS_NOISE_SALT: u64 = 0x5EED_0B5E_7A71_0000;
+
+/// candle's CPU backend has no bf16 conv2d: the VAE runs in f32 there.
+fn vae_dtype(dtype: DType, dev: &Device) -> DType {
+    if dev.is_cpu() && dtype == DType::BF16 {
+        tracing::warn!("bf16 convolutions are not supported on CPU: running the VAE in f32");
+        DType::F32
+    } else {
+        dtype
+    }
+}
+
+/// Loads the DiT of a bundle (our layout or the released SAT checkpoint).
+pub fn load_dit(bundle: &Bundle, dtype: DType, dev: &Device) -> Result<Transformer> {
+    use crate::models::transformer::{load, LoadOptions};
+    let opts = LoadOptions { config: Some(bundle.config.model.clone()), ..Default::default() };
+    match &bundle.dit {
+        DitWeights::Safetensors(files) if files.len() == 1 => load(&files[0], &opts, dtype, dev),
+        DitWeights::Safetensors(_) => load(&bundle.root, &opts, dtype, dev),
+        DitWeights::Sat(p) => load(p, &opts, dtype, dev),
+    }
+}
