@@ -114,10 +114,9 @@ pub struct Inspection {
 /// PyTorch's `sum(p.numel() for p in model.parameters())` leaves them out).
 pub fn is_buffer(format: Format, name: &str) -> bool {
     match format {
-        // diffusers `CogVideoXPatchEmbed` registers `pos_embedding` as a (persistent) buffer.
-        Format::DiffusersCogVideoXTransformer | Format::VideoVla => {
-            name == "patch_embed.pos_embedding"
-        }
+        // diffusers `CogVideoXPatchEmbed` registers `pos_embedding` as a (persistent) buffer;
+        // in VideoVLA (SAT `pos_embedding` nn.Parameter) it is trained, so it counts there.
+        Format::DiffusersCogVideoXTransformer => name == "patch_embed.pos_embedding",
         // SAT `Rotary3DPositionEmbeddingMixin` registers its cos/sin tables as persistent buffers.
         Format::SatVideoVla => name.ends_with("freqs_cos") || name.ends_with("freqs_sin"),
         _ => false,

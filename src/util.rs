@@ -21,6 +21,13 @@ pub fn did_you_mean<'a, I: IntoIterator<Item = &'a str>>(
     candidates: I,
 ) -> Option<&'a str> {
     let limit = (word.chars().count() / 3).max(2);
+    let candidates: Vec<&'a str> = candidates.into_iter().collect();
+    // A unique candidate that starts with the word (`fractal` -> `fractal20220817_data`).
+    let prefixed: Vec<&'a str> =
+        candidates.iter().copied().filter(|c| word.len() >= 3 && c.starts_with(word)).collect();
+    if prefixed.len() == 1 {
+        return Some(prefixed[0]);
+    }
     candidates
         .into_iter()
         .map(|c| (edit_distance(word, c), c))
@@ -38,10 +45,33 @@ mod tests {
         assert_eq!(edit_distance("kitten", "sitting"), 3);
         let keys = ["num_layers", "num_attention_heads", "patch_size"];
         assert_eq!(did_you_mean("num_layerz", keys), Some("num_layers"));
-        assert_eq!(
-            did_you_mean("fractal", ["fractal20220817_data", "bridge"]),
-            None
-        );
+        assert_eq!(did_you_mean("fractal", ["fractal20220817_data", "bridge"]), Some("fractal20220817_data"));
+        assert_eq!(did_you_mean("xyz", ["fractal20220817_data", "bridge"]), None);
         assert_eq!(did_you_mean("zzzzzz", keys), None);
+    }
+}
+
+/// Peak resident set size of this process in bytes (`VmHWM` of /proc/self/status; None where
+/// that file does not exist).
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// `1.23 GiB`-style size.
+pub fn human_bytes(n: u64) -> String {
+    const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = n as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{n} B")
+    } else {
+        format!("{v:.2} {}", UNITS[u])
     }
 }

@@ -6,7 +6,9 @@
 mod common;
 
 use common::{fixture, load_tensors, manifest, rel_l2};
-use videovla::pipeline::{load_observation, predict, Bundle, BundleOverrides, InjectedNoise, PredictOptions, Request};
+use videovla::pipeline::{
+    load_observation, predict, Bundle, BundleOverrides, InjectedNoise, PredictOptions, Request,
+};
 
 fn opts(noise: Option<InjectedNoise>) -> PredictOptions {
     PredictOptions {
@@ -41,7 +43,10 @@ fn pipeline_matches_reference_with_replayed_noise() {
     let t = load_tensors(&fixture("pipeline/reference.safetensors"));
     let n = e["num_draws"].as_u64().unwrap() as usize;
     let draws = (0..n).map(|i| t[&format!("draw_{i:03}")].clone()).collect();
-    let noise = InjectedNoise { observation: t["observation_noise"].clone(), sampler: draws };
+    let noise = InjectedNoise {
+        observation: t["observation_noise"].clone(),
+        sampler: draws,
+    };
     let req = Request {
         image: load_observation(&fixture("pipeline/observation.png")).unwrap(),
         instruction: e["instruction"].as_str().unwrap().to_string(),
@@ -64,15 +69,24 @@ fn same_seed_same_actions_other_seed_differs() {
     let b = bundle();
     let mut o = opts(None);
     o.seed = 3;
-    let a = predict(&b, std::slice::from_ref(&req), &o).unwrap().raw_actions;
-    let a2 = predict(&b, std::slice::from_ref(&req), &o).unwrap().raw_actions;
+    let a = predict(&b, std::slice::from_ref(&req), &o)
+        .unwrap()
+        .raw_actions;
+    let a2 = predict(&b, std::slice::from_ref(&req), &o)
+        .unwrap()
+        .raw_actions;
     o.seed = 4;
-    let c = predict(&b, std::slice::from_ref(&req), &o).unwrap().raw_actions;
+    let c = predict(&b, std::slice::from_ref(&req), &o)
+        .unwrap()
+        .raw_actions;
     assert_eq!(a.dims(), &[1, 6, 7]);
     let v: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
     assert!(v.iter().all(|x| x.is_finite()));
     assert_eq!(v, a2.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-    assert!(rel_l2(&a, &c) > 1e-3, "different seeds gave the same actions");
+    assert!(
+        rel_l2(&a, &c) > 1e-3,
+        "different seeds gave the same actions"
+    );
 }
 
 #[test]
@@ -83,15 +97,35 @@ fn each_stage_matches_reference() {
     let t = load_tensors(&fixture("pipeline/reference.safetensors"));
     let b = bundle();
     let dev = candle_core::Device::Cpu;
-    let text = encode_text(&b, &[e["instruction"].as_str().unwrap()], candle_core::DType::F32, &dev, None).unwrap();
+    let text = encode_text(
+        &b,
+        &[e["instruction"].as_str().unwrap()],
+        candle_core::DType::F32,
+        &dev,
+        None,
+    )
+    .unwrap();
     let r = rel_l2(&text, &t["text_embedding"]);
     assert!(r <= 1e-5, "text embedding rel-L2 {r:.3e}");
-    let req = Request { image: load_observation(&fixture("pipeline/observation.png")).unwrap(), instruction: String::new() };
+    let req = Request {
+        image: load_observation(&fixture("pipeline/observation.png")).unwrap(),
+        instruction: String::new(),
+    };
     let obs = observations(&b, &[req], &dev).unwrap();
     let r = rel_l2(&obs, &t["observation"]);
     assert!(r <= 1e-5, "preprocessed observation rel-L2 {r:.3e}");
-    let vae = videovla::models::vae::AutoencoderKLCogVideoX::load(&b.vae, candle_core::DType::F32, &dev).unwrap();
-    let il = image_latents(&vae, &t["observation"], b.config.vae.scaling_factor, 3, Some(&t["observation_noise"]), 0).unwrap();
+    let vae =
+        videovla::models::vae::AutoencoderKLCogVideoX::load(&b.vae, candle_core::DType::F32, &dev)
+            .unwrap();
+    let il = image_latents(
+        &vae,
+        &t["observation"],
+        b.config.vae.scaling_factor,
+        3,
+        Some(&t["observation_noise"]),
+        0,
+    )
+    .unwrap();
     let r = rel_l2(&il, &t["image_latents"]);
     assert!(r <= 1e-5, "image latents rel-L2 {r:.3e}");
 }

@@ -6,19 +6,29 @@ use image::RgbImage;
 use std::process::Command;
 
 fn ffprobe_available() -> bool {
-    Command::new("ffprobe").arg("-version").output().is_ok_and(|o| o.status.success())
+    Command::new("ffprobe")
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success())
 }
 
 fn clip(n: usize, w: u32, h: u32) -> Vec<RgbImage> {
     (0..n)
-        .map(|t| RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 3 + t as u32 * 5) as u8, (y * 2) as u8, 90])))
+        .map(|t| {
+            RgbImage::from_fn(w, h, |x, y| {
+                image::Rgb([(x * 3 + t as u32 * 5) as u8, (y * 2) as u8, 90])
+            })
+        })
         .collect()
 }
 
 #[test]
 fn ffprobe_reads_our_mp4() {
     if !ffprobe_available() {
-        assert!(std::env::var_os("CI").is_none(), "ffprobe is required under CI (.ci/run installs ffmpeg)");
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "ffprobe is required under CI (.ci/run installs ffmpeg)"
+        );
         eprintln!("ffprobe not found: skipping the independent-decoder check");
         return;
     }
@@ -40,7 +50,11 @@ fn ffprobe_reads_our_mp4() {
         .arg(&path)
         .output()
         .unwrap();
-    assert!(out.status.success(), "ffprobe failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "ffprobe failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let s = &j["streams"][0];
     assert_eq!(s["codec_name"], "h264");
@@ -50,6 +64,15 @@ fn ffprobe_reads_our_mp4() {
     assert_eq!(s["avg_frame_rate"], "8/1");
 
     // A full decode by FFmpeg reports no errors.
-    let dec = Command::new("ffmpeg").args(["-v", "error", "-i"]).arg(&path).args(["-f", "null", "-"]).output().unwrap();
-    assert!(dec.status.success() && dec.stderr.is_empty(), "ffmpeg decode: {}", String::from_utf8_lossy(&dec.stderr));
+    let dec = Command::new("ffmpeg")
+        .args(["-v", "error", "-i"])
+        .arg(&path)
+        .args(["-f", "null", "-"])
+        .output()
+        .unwrap();
+    assert!(
+        dec.status.success() && dec.stderr.is_empty(),
+        "ffmpeg decode: {}",
+        String::from_utf8_lossy(&dec.stderr)
+    );
 }

@@ -4,9 +4,21 @@ use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 use videovla::device::{parse_dtype, DeviceSpec};
 
+mod bench;
 mod component;
+mod component_t5;
+mod component_transformer;
+mod component_vae;
 mod config;
+mod convert;
+mod encode_text;
+mod imagine;
 mod inspect;
+mod policy_opts;
+mod predict;
+mod schedule;
+mod stats;
+mod tokenize;
 
 /// VideoVLA in Rust: a robot policy made from the CogVideoX-5B video diffusion transformer.
 ///
@@ -97,6 +109,22 @@ pub enum Command {
     Config(config::ConfigArgs),
     /// Run one network (VAE, T5, transformer) on tensors from a safetensors file.
     Component(component::ComponentArgs),
+    /// Time a component (and its peak memory) for comparison with the PyTorch reference.
+    Bench(bench::BenchArgs),
+    /// Action statistics of a robot dataset (mean/std/min/max/q01/q99 per dim) for normalisation.
+    Stats(stats::StatsArgs),
+    /// T5 token ids of instructions, padded/truncated as the text encoder is fed.
+    Tokenize(tokenize::TokenizeArgs),
+    /// Instructions -> T5 embeddings [B, 226, 4096] (safetensors), with an optional cache.
+    EncodeText(encode_text::EncodeTextArgs),
+    /// A sampler's per-step table: timesteps, alphas_cumprod, CFG scales, coefficients.
+    Schedule(schedule::ScheduleArgs),
+    /// Predict the next action chunk from an observation image and an instruction.
+    Predict(predict::PredictArgs),
+    /// Predict, then decode the imagined future: MP4, PNG frames and a contact sheet.
+    Imagine(imagine::ImagineArgs),
+    /// Convert a released SAT checkpoint (or a diffusers backbone) into a videovla checkpoint.
+    Convert(convert::ConvertArgs),
 }
 
 /// Logging to stderr: RUST_LOG wins, else -q/-v pick the level.
@@ -120,6 +148,14 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Inspect(a) => inspect::run(&cli.global, a),
         Command::Config(a) => config::run(&cli.global, a),
+        Command::Convert(a) => convert::run(&cli.global, a),
+        Command::Predict(a) => predict::run(&cli.global, a),
+        Command::Imagine(a) => imagine::run(&cli.global, a),
         Command::Component(a) => component::run(&cli.global, a),
+        Command::Bench(a) => bench::run(&cli.global, a),
+        Command::Stats(a) => stats::run(&cli.global, a),
+        Command::Tokenize(a) => tokenize::run(&cli.global, a),
+        Command::EncodeText(a) => encode_text::run(&cli.global, a),
+        Command::Schedule(a) => schedule::run(&cli.global, a),
     }
 }

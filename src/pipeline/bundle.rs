@@ -52,7 +52,10 @@ fn looks_like_hub_id(s: &str) -> bool {
     let parts: Vec<&str> = s.split('/').collect();
     parts.len() == 2
         && parts.iter().all(|p| {
-            !p.is_empty() && !p.starts_with('.') && p.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+            !p.is_empty()
+                && !p.starts_with('.')
+                && p.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
         })
 }
 
@@ -60,7 +63,11 @@ fn looks_like_hub_id(s: &str) -> bool {
 /// `base`), else a hub id found in the local Hugging Face cache.
 pub fn resolve_source(source: &str, base: &Path, component: Component) -> Result<PathBuf> {
     let direct = Path::new(source);
-    let candidates = if direct.is_absolute() { vec![direct.to_path_buf()] } else { vec![base.join(source), direct.to_path_buf()] };
+    let candidates = if direct.is_absolute() {
+        vec![direct.to_path_buf()]
+    } else {
+        vec![base.join(source), direct.to_path_buf()]
+    };
     if let Some(p) = candidates.iter().find(|p| p.exists()) {
         return Ok(p.clone());
     }
@@ -68,7 +75,11 @@ pub fn resolve_source(source: &str, base: &Path, component: Component) -> Result
         return Err(Error::msg(format!(
             "{} `{source}`: no such file or directory (looked at {})",
             component.what(),
-            candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+            candidates
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         )));
     }
     let cache = hf_hub::Cache::from_env();
@@ -138,8 +149,15 @@ impl Bundle {
                 ));
             }
             let name = o.config.as_deref().unwrap_or("videovla-5b");
-            let root = path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
-            (root, Config::load(name, &o.set)?, DitWeights::Sat(path.to_path_buf()))
+            let root = path
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| PathBuf::from("."));
+            (
+                root,
+                Config::load(name, &o.set)?,
+                DitWeights::Sat(path.to_path_buf()),
+            )
         } else {
             let cfg_path = path.join(CONFIG_FILE);
             if !cfg_path.is_file() {
@@ -148,7 +166,22 @@ impl Bundle {
                     format!("not a videovla checkpoint: {CONFIG_FILE} is missing (a bundle holds {CONFIG_FILE}, model.safetensors and {NORM_STATS_FILE})"),
                 ));
             }
-            let source = o.config.clone().unwrap_or_else(|| cfg_path.display().to_string());
+            let raw: serde_json::Value = crate::error::read_json(&cfg_path)?;
+            let class = raw.get("_class_name").or_else(|| raw.get("architectures").and_then(|a| a.get(0)));
+            if let Some(class) = class {
+                return Err(Error::checkpoint(
+                    path,
+                    format!(
+                        "not a videovla checkpoint: its config.json describes a {class} (a videovla \
+                         checkpoint's config.json has model/vae/text/diffusion sections; convert a \
+                         backbone with `videovla convert`)"
+                    ),
+                ));
+            }
+            let source = o
+                .config
+                .clone()
+                .unwrap_or_else(|| cfg_path.display().to_string());
             let config = Config::load(&source, &o.set)?;
             let files = crate::checkpoint::weight_files(path)?;
             (path.to_path_buf(), config, DitWeights::Safetensors(files))
@@ -168,7 +201,10 @@ impl Bundle {
             resolve_source(s, &root, c)
         };
         let text_encoder = need(&o.text_encoder, &config.text.source, Component::TextEncoder)?;
-        let tok_src = o.tokenizer.clone().or_else(|| config.text.tokenizer.clone());
+        let tok_src = o
+            .tokenizer
+            .clone()
+            .or_else(|| config.text.tokenizer.clone());
         let tokenizer = match tok_src {
             Some(s) => resolve_source(&s, &root, Component::Tokenizer)?,
             None => text_encoder.clone(),
@@ -203,13 +239,23 @@ mod tests {
     #[test]
     fn missing_sources_name_paths_and_cache() {
         let dir = tempfile::tempdir().unwrap();
-        let e = resolve_source("no-such-dir", dir.path(), Component::Vae).unwrap_err().to_string();
+        let e = resolve_source("no-such-dir", dir.path(), Component::Vae)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("VAE") && e.contains("no-such-dir"), "{e}");
         std::env::set_var("HF_HOME", dir.path());
-        let e = resolve_source("org/missing-model", dir.path(), Component::TextEncoder).unwrap_err().to_string();
-        assert!(e.contains("models--org--missing-model") && e.contains("config.json"), "{e}");
+        let e = resolve_source("org/missing-model", dir.path(), Component::TextEncoder)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("models--org--missing-model") && e.contains("config.json"),
+            "{e}"
+        );
         std::fs::create_dir_all(dir.path().join("vae")).unwrap();
-        assert_eq!(resolve_source("vae", dir.path(), Component::Vae).unwrap(), dir.path().join("vae"));
+        assert_eq!(
+            resolve_source("vae", dir.path(), Component::Vae).unwrap(),
+            dir.path().join("vae")
+        );
     }
 
     #[test]
@@ -222,7 +268,10 @@ mod tests {
         std::fs::create_dir_all(repo.join("refs")).unwrap();
         std::fs::write(repo.join("refs/main"), "abc123").unwrap();
         let cache = hf_hub::Cache::new(dir.path().join("hub"));
-        let got = cache.repo(hf_hub::Repo::model("org/model".into())).get("vae/config.json").unwrap();
+        let got = cache
+            .repo(hf_hub::Repo::model("org/model".into()))
+            .get("vae/config.json")
+            .unwrap();
         assert_eq!(got, snap.join("vae/config.json"));
     }
 }

@@ -5,6 +5,7 @@
 //! the DiT (mmap'd/loaded in the chosen dtype) samples; the VAE decoder runs only for `imagine`.
 
 pub mod bundle;
+pub mod norm;
 pub mod observation;
 
 pub use bundle::{resolve_source, Bundle, BundleOverrides, Component, DitWeights};
@@ -14,7 +15,8 @@ pub use observation::{load_observation, observation_tensor};
 pub const RELEASED_ROBOT_ID: u32 = 7;
 
 use crate::diffusion::{
-    build_sampler, Branches, Denoiser, ModelInput, NoiseSource, Prediction, SampleShape, SamplerOverrides,
+    build_sampler, Branches, Denoiser, ModelInput, NoiseSource, Prediction, SampleShape,
+    SamplerOverrides,
 };
 use crate::models::t5::{encode_instructions, EmbeddingCache, EncodeOptions, T5Tokenizer};
 use crate::models::transformer::{DitInputs, RopeTables, Transformer};
@@ -35,10 +37,20 @@ pub struct DitDenoiser<'a> {
     pub rope: Option<RopeTables>,
     /// Model calls made so far (for timing reports).
     pub calls: usize,
+    /// Ticked once per model call (one call per sampler step; CFG batches both branches).
+    pub progress: Option<indicatif::ProgressBar>,
 }
 
 impl DitDenoiser<'_> {
-    fn forward(&self, video: &Tensor, actions: &Tensor, t: usize, text: &Tensor, image: &Tensor, ids: &Tensor) -> Result<Prediction> {
+    fn forward(
+        &self,
+        video: &Tensor,
+        actions: &Tensor,
+        t: usize,
+        text: &Tensor,
+        image: &Tensor,
+        ids: &Tensor,
+    ) -> Result<Prediction> {
         let dt = self.dit.dtype();
         let b = video.dim(0)?;
         let timestep = Tensor::full(t as f32, b, video.device())?;
@@ -58,7 +70,10 @@ impl DitDenoiser<'_> {
         let action = out
             .action
             .ok_or_else(|| Error::msg("the transformer has no action head (num_action_tokens = 0): not a VideoVLA checkpoint"))?;
-        Ok(Prediction { video: out.video.to_dtype(DType::F32)?, actions: action.to_dtype(DType::F32)? })
+        Ok(Prediction {
+            video: out.video.to_dtype(DType::F32)?,
+            actions: action.to_dtype(DType::F32)?,
+        })
     }
 }
 
@@ -71,9 +86,19 @@ impl Denoiser for DitDenoiser<'_> {
             )));
         }
         self.calls += 1;
+        if let Some(p) = &self.progress {
+            p.inc(1);
+        }
         let t = input.video_timestep;
         match input.branches {
-            Branches::Cond => self.forward(input.video, input.actions, t, &self.text, &self.image_latents, &self.robot_ids),
+            Branches::Cond => self.forward(
+                input.video,
+                input.actions,
+                t,
+                &self.text,
+                &self.image_latents,
+                &self.robot_ids,
+            ),
             Branches::UncondCond => {
                 // Released CFG batch: [uncond (zero text), cond], same image/actions/robot id.
                 let two = |x: &Tensor| Tensor::cat(&[x, x], 0);
@@ -153,7 +178,13 @@ fn ms(t: Instant) -> f64 {
 
 /// Stage 1: tokenizes and encodes the instructions (`[B, L, D]`); T5 is loaded only on cache
 /// misses and dropped before this returns.
-pub fn encode_text(bundle: &Bundle, texts: &[&str], dtype: DType, dev: &Device, cache: Option<&std::path::Path>) -> Result<Tensor> {
+pub fn encode_text(
+    bundle: &Bundle,
+    texts: &[&str],
+    dtype: DType,
+    dev: &Device,
+    cache: Option<&std::path::Path>,
+) -> Result<Tensor> {
     let tokenizer = T5Tokenizer::from_path(&bundle.tokenizer)?;
     let cache = cache.map(EmbeddingCache::open).transpose()?;
     let encoded = encode_instructions(
@@ -175,7 +206,10 @@ pub fn encode_text(bundle: &Bundle, texts: &[&str], dtype: DType, dev: &Device, 
 /// Stage 2: `[B, 3, 1, H, W]` observations in [-1, 1] at the model resolution.
 pub fn observations(bundle: &Bundle, requests: &[Request], dev: &Device) -> Result<Tensor> {
     let (h, w) = bundle.config.image_size();
-    let obs = requests.iter().map(|r| observation_tensor(&r.image, h, w, dev)).collect::<Result<Vec<_>>>()?;
+    let obs = requests
+        .iter()
+        .map(|r| observation_tensor(&r.image, h, w, dev))
+        .collect::<Result<Vec<_>>>()?;
     Ok(Tensor::cat(&obs, 0)?)
 }
 
@@ -197,7 +231,13 @@ pub fn image_latents(
     let z0 = (z0.to_dtype(DType::F32)? * scaling_factor)?.permute((0, 2, 1, 3, 4))?; // B,1,C,h,w
     let (b, _, c, lh, lw) = z0.dims5()?;
     if frames > 1 {
-        Ok(Tensor::cat(&[&z0, &Tensor::zeros((b, frames - 1, c, lh, lw), DType::F32, z0.device())?], 1)?)
+        Ok(Tensor::cat(
+            &[
+                &z0,
+                &Tensor::zeros((b, frames - 1, c, lh, lw), DType::F32, z0.device())?,
+            ],
+            1,
+        )?)
     } else {
         Ok(z0)
     }
@@ -216,8 +256,30 @@ pub fn denoise(
     let dev = image_latents.device().clone();
     let sampler = build_sampler(&cfg.diffusion, &opts.sampler)?;
     let robot_ids = Tensor::full(opts.robot_id, b, &dev)?;
-    let rope = if dit.config().use_rotary_positional_embeddings { Some(dit.rope_tables(frames, lh, lw)?) } else { None };
-    let mut den = DitDenoiser { dit, text, image_latents, robot_ids, rope, calls: 0 };
+    let rope = if dit.config().use_rotary_positional_embeddings {
+        Some(dit.rope_tables(frames, lh, lw)?)
+    } else {
+        None
+    };
+    let progress = opts.progress.then(|| {
+        let p = indicatif::ProgressBar::new(sampler.num_steps() as u64);
+        p.set_style(
+            indicatif::ProgressStyle::with_template(
+                "denoising {bar:30} {pos}/{len} steps [{elapsed_precise} < {eta_precise}]",
+            )
+            .expect("valid template"),
+        );
+        p
+    });
+    let mut den = DitDenoiser {
+        dit,
+        text,
+        image_latents,
+        robot_ids,
+        rope,
+        calls: 0,
+        progress,
+    };
     let shape = SampleShape {
         video: vec![b, frames, c, lh, lw],
         actions: vec![b, cfg.model.num_action_tokens, cfg.model.action_dim],
@@ -228,11 +290,18 @@ pub fn denoise(
         None => NoiseSource::seeded(opts.seed),
     };
     let out = sampler.sample(&mut den, &shape, &mut noise, false)?;
+    if let Some(p) = &den.progress {
+        p.finish_and_clear();
+    }
     Ok((out, den.calls))
 }
 
 /// Runs the whole pipeline on a batch of requests.
-pub fn predict(bundle: &Bundle, requests: &[Request], opts: &PredictOptions) -> Result<PredictOutput> {
+pub fn predict(
+    bundle: &Bundle,
+    requests: &[Request],
+    opts: &PredictOptions,
+) -> Result<PredictOutput> {
     if requests.is_empty() {
         return Err(Error::msg("predict: no requests"));
     }
@@ -248,7 +317,9 @@ pub fn predict(bundle: &Bundle, requests: &[Request], opts: &PredictOptions) -> 
     let t0 = Instant::now();
     let vae = AutoencoderKLCogVideoX::load(&bundle.vae, vae_dtype(opts.dtype, dev), dev)?;
     let obs = observations(bundle, requests, dev)?;
-    let frames = opts.latent_frames.unwrap_or_else(|| cfg.model.latent_frames());
+    let frames = opts
+        .latent_frames
+        .unwrap_or_else(|| cfg.model.latent_frames());
     let noise = opts.noise.as_ref().map(|n| &n.observation);
     let image = image_latents(&vae, &obs, cfg.vae.scaling_factor, frames, noise, opts.seed)?;
     let vae = if opts.decode { Some(vae) } else { None };
@@ -264,7 +335,8 @@ pub fn predict(bundle: &Bundle, requests: &[Request], opts: &PredictOptions) -> 
     let t0 = Instant::now();
     let video = match vae {
         Some(vae) => {
-            let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?.to_dtype(vae.dtype())?;
+            let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?
+                .to_dtype(vae.dtype())?;
             Some(vae.decode(&z)?.to_dtype(DType::F32)?)
         }
         None => None,
@@ -274,7 +346,13 @@ pub fn predict(bundle: &Bundle, requests: &[Request], opts: &PredictOptions) -> 
         raw_actions: out.actions,
         latents: out.video,
         video,
-        timing: Timing { text: text_ms, vae_encode: vae_encode_ms, denoise: denoise_ms, vae_decode: vae_decode_ms, total: ms(t_total) },
+        timing: Timing {
+            text: text_ms,
+            vae_encode: vae_encode_ms,
+            denoise: denoise_ms,
+            vae_decode: vae_decode_ms,
+            total: ms(t_total),
+        },
         model_calls,
     })
 }
@@ -295,7 +373,10 @@ fn vae_dtype(dtype: DType, dev: &Device) -> DType {
 /// Loads the DiT of a bundle (our layout or the released SAT checkpoint).
 pub fn load_dit(bundle: &Bundle, dtype: DType, dev: &Device) -> Result<Transformer> {
     use crate::models::transformer::{load, LoadOptions};
-    let opts = LoadOptions { config: Some(bundle.config.model.clone()), ..Default::default() };
+    let opts = LoadOptions {
+        config: Some(bundle.config.model.clone()),
+        ..Default::default()
+    };
     match &bundle.dit {
         DitWeights::Safetensors(files) if files.len() == 1 => load(&files[0], &opts, dtype, dev),
         DitWeights::Safetensors(_) => load(&bundle.root, &opts, dtype, dev),

@@ -18,23 +18,35 @@ pub fn load_observation(path: &Path) -> Result<Rgb8> {
     let reader = image::ImageReader::new(std::io::Cursor::new(&bytes))
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
-    let (w, h) = reader
-        .into_dimensions()
-        .map_err(|e| Error::msg(format!("{}: not a readable PNG/JPEG image: {e}", path.display())))?;
+    let (w, h) = reader.into_dimensions().map_err(|e| {
+        Error::msg(format!(
+            "{}: not a readable PNG/JPEG image: {e}",
+            path.display()
+        ))
+    })?;
     check_size(w, h).map_err(|m| Error::msg(format!("{}: {m}", path.display())))?;
     let img = image::load_from_memory(&bytes)
         .map_err(|e| Error::msg(format!("{}: cannot decode image: {e}", path.display())))?;
     let rgb = img.to_rgb8();
-    Ok(Rgb8 { width: rgb.width() as usize, height: rgb.height() as usize, data: rgb.into_raw() })
+    Ok(Rgb8 {
+        width: rgb.width() as usize,
+        height: rgb.height() as usize,
+        data: rgb.into_raw(),
+    })
 }
 
 /// Checks that an image is neither tiny nor huge.
 pub fn check_size(w: u32, h: u32) -> std::result::Result<(), String> {
     if w < MIN_SIDE || h < MIN_SIDE {
-        return Err(format!("image is {w}x{h}; both sides must be at least {MIN_SIDE} pixels"));
+        return Err(format!(
+            "image is {w}x{h}; both sides must be at least {MIN_SIDE} pixels"
+        ));
     }
     if (w as u64) * (h as u64) > MAX_PIXELS {
-        return Err(format!("image is {w}x{h} = {} pixels; the limit is {MAX_PIXELS}", w as u64 * h as u64));
+        return Err(format!(
+            "image is {w}x{h} = {} pixels; the limit is {MAX_PIXELS}",
+            w as u64 * h as u64
+        ));
     }
     Ok(())
 }
@@ -59,29 +71,57 @@ mod tests {
     #[test]
     fn odd_formats_become_rgb() {
         let dir = tempfile::tempdir().unwrap();
-        let g = write(dir.path(), "g.png", image::DynamicImage::ImageLuma8(image::GrayImage::from_pixel(20, 30, image::Luma([77]))));
+        let g = write(
+            dir.path(),
+            "g.png",
+            image::DynamicImage::ImageLuma8(image::GrayImage::from_pixel(
+                20,
+                30,
+                image::Luma([77]),
+            )),
+        );
         let o = load_observation(&g).unwrap();
         assert_eq!((o.width, o.height), (20, 30));
         assert_eq!(&o.data[..3], &[77, 77, 77]);
         let rgba = image::RgbaImage::from_pixel(32, 32, image::Rgba([10, 20, 30, 0]));
-        let o = load_observation(&write(dir.path(), "a.png", image::DynamicImage::ImageRgba8(rgba))).unwrap();
+        let o = load_observation(&write(
+            dir.path(),
+            "a.png",
+            image::DynamicImage::ImageRgba8(rgba),
+        ))
+        .unwrap();
         assert_eq!(&o.data[..3], &[10, 20, 30]);
-        let deep = image::ImageBuffer::<image::Rgb<u16>, _>::from_pixel(16, 16, image::Rgb([65535u16, 0, 32896]));
-        let o = load_observation(&write(dir.path(), "d.png", image::DynamicImage::ImageRgb16(deep))).unwrap();
+        let deep = image::ImageBuffer::<image::Rgb<u16>, _>::from_pixel(
+            16,
+            16,
+            image::Rgb([65535u16, 0, 32896]),
+        );
+        let o = load_observation(&write(
+            dir.path(),
+            "d.png",
+            image::DynamicImage::ImageRgb16(deep),
+        ))
+        .unwrap();
         assert_eq!(&o.data[..3], &[255, 0, 128]);
     }
 
     #[test]
     fn bad_images_are_clear_errors() {
         let dir = tempfile::tempdir().unwrap();
-        let tiny = write(dir.path(), "t.png", image::DynamicImage::ImageRgb8(image::RgbImage::new(4, 40)));
+        let tiny = write(
+            dir.path(),
+            "t.png",
+            image::DynamicImage::ImageRgb8(image::RgbImage::new(4, 40)),
+        );
         let e = load_observation(&tiny).unwrap_err().to_string();
         assert!(e.contains("4x40") && e.contains("at least 16"), "{e}");
         let junk = dir.path().join("j.png");
         std::fs::write(&junk, b"definitely not an image").unwrap();
         let e = load_observation(&junk).unwrap_err().to_string();
         assert!(e.contains("j.png"), "{e}");
-        let e = load_observation(&dir.path().join("missing.png")).unwrap_err().to_string();
+        let e = load_observation(&dir.path().join("missing.png"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing.png"), "{e}");
     }
 }

@@ -30,7 +30,10 @@ pub fn frames_from_tensor(video: &Tensor) -> Result<Vec<RgbImage>> {
     };
     let (c, t, h, w) = video.dims4()?;
     if c != 3 {
-        return Err(Error::msg(format!("expected 3 colour channels, got {c} (shape {:?})", video.dims())));
+        return Err(Error::msg(format!(
+            "expected 3 colour channels, got {c} (shape {:?})",
+            video.dims()
+        )));
     }
     let v = ((video.to_dtype(DType::F32)? + 1.0)? / 2.0)?.clamp(0f32, 1f32)?;
     let v = (v * 255.0)?.permute((1, 2, 3, 0))?.contiguous()?; // T, H, W, C
@@ -38,8 +41,12 @@ pub fn frames_from_tensor(video: &Tensor) -> Result<Vec<RgbImage>> {
     let per = h * w * 3;
     (0..t)
         .map(|i| {
-            let px: Vec<u8> = data[i * per..(i + 1) * per].iter().map(|x| *x as u8).collect();
-            RgbImage::from_raw(w as u32, h as u32, px).ok_or_else(|| Error::msg("frame buffer size mismatch"))
+            let px: Vec<u8> = data[i * per..(i + 1) * per]
+                .iter()
+                .map(|x| *x as u8)
+                .collect();
+            RgbImage::from_raw(w as u32, h as u32, px)
+                .ok_or_else(|| Error::msg("frame buffer size mismatch"))
         })
         .collect()
 }
@@ -52,7 +59,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 pub(crate) fn tmp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
@@ -90,14 +100,17 @@ pub fn load_frames(path: &Path) -> Result<Vec<RgbImage>> {
             .map_err(|e| Error::io(path, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                p.extension()
-                    .and_then(|e| e.to_str())
-                    .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+                p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
             })
             .collect();
         files.sort();
         if files.is_empty() {
-            return Err(Error::msg(format!("{}: no .png/.jpg frames in this directory", path.display())));
+            return Err(Error::msg(format!(
+                "{}: no .png/.jpg frames in this directory",
+                path.display()
+            )));
         }
         return files
             .iter()
@@ -128,6 +141,9 @@ mod tests {
         assert_eq!(frames[0].dimensions(), (3, 2));
         assert_eq!(frames[1].get_pixel(2, 1).0, [0, 255, 127]);
         let bad = Tensor::zeros((4, 2, 2, 3), DType::F32, &Device::Cpu).unwrap();
-        assert!(frames_from_tensor(&bad).unwrap_err().to_string().contains("3 colour channels"));
+        assert!(frames_from_tensor(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("3 colour channels"));
     }
 }

@@ -4,7 +4,9 @@
 
 use crate::{Error, Result};
 use image::RgbImage;
-use openh264::encoder::{Encoder, EncoderConfig, FrameRate, IntraFramePeriod, QpRange, RateControlMode};
+use openh264::encoder::{
+    Encoder, EncoderConfig, FrameRate, IntraFramePeriod, QpRange, RateControlMode,
+};
 use openh264::formats::{RgbSliceU8, YUVBuffer};
 use openh264::OpenH264API;
 use std::path::Path;
@@ -52,7 +54,11 @@ fn split_annex_b(data: &[u8]) -> Vec<&[u8]> {
     }
     let mut out = Vec::with_capacity(starts.len());
     for (k, &s) in starts.iter().enumerate() {
-        let mut e = if k + 1 < starts.len() { starts[k + 1] - 3 } else { data.len() };
+        let mut e = if k + 1 < starts.len() {
+            starts[k + 1] - 3
+        } else {
+            data.len()
+        };
         // A 4-byte start code leaves one extra zero before the next 00 00 01.
         while e > s && data[e - 1] == 0 && k + 1 < starts.len() {
             e -= 1;
@@ -77,13 +83,22 @@ fn even_frame(img: &RgbImage) -> RgbImage {
 /// Encodes `frames` (all the same size) as an H.264 MP4 at `fps` frames per second.
 pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
     if frames.is_empty() {
-        return Err(Error::msg(format!("{}: no frames to write", path.display())));
+        return Err(Error::msg(format!(
+            "{}: no frames to write",
+            path.display()
+        )));
     }
     if !(fps > 0.0 && fps <= 240.0) {
-        return Err(Error::msg(format!("fps {fps}: expected a value in (0, 240]")));
+        return Err(Error::msg(format!(
+            "fps {fps}: expected a value in (0, 240]"
+        )));
     }
     let (w0, h0) = frames[0].dimensions();
-    if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.dimensions() != (w0, h0)) {
+    if let Some((i, f)) = frames
+        .iter()
+        .enumerate()
+        .find(|(_, f)| f.dimensions() != (w0, h0))
+    {
         return Err(Error::msg(format!(
             "frame {i} is {}x{}, frame 0 is {w0}x{h0}: all frames must have one size",
             f.width(),
@@ -95,7 +110,9 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
         .max_frame_rate(FrameRate::from_hz(fps as f32))
         .rate_control_mode(RateControlMode::Quality)
         .qp(QpRange::new(QP_MIN, QP_MAX))
-        .intra_frame_period(IntraFramePeriod::from_num_frames((fps * KEYFRAME_SECONDS).ceil().max(1.0) as u32));
+        .intra_frame_period(IntraFramePeriod::from_num_frames(
+            (fps * KEYFRAME_SECONDS).ceil().max(1.0) as u32,
+        ));
     let mut enc = Encoder::with_api_config(OpenH264API::from_source(), config).map_err(h264_err)?;
 
     let mut sps: Option<Vec<u8>> = None;
@@ -103,7 +120,8 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
     let mut samples: Vec<(Vec<u8>, bool)> = Vec::with_capacity(frames.len());
     for f in frames {
         let f = even_frame(f);
-        let yuv = YUVBuffer::from_rgb8_source(RgbSliceU8::new(f.as_raw(), (w as usize, h as usize)));
+        let yuv =
+            YUVBuffer::from_rgb8_source(RgbSliceU8::new(f.as_raw(), (w as usize, h as usize)));
         let bs = enc.encode(&yuv).map_err(h264_err)?.to_vec();
         let mut avcc = Vec::with_capacity(bs.len());
         let mut sync = false;
@@ -134,7 +152,10 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
     let mp4_config = ::mp4::Mp4Config {
         major_brand: "isom".parse().expect("fourcc"),
         minor_version: 512,
-        compatible_brands: ["isom", "iso2", "avc1", "mp41"].iter().map(|b| b.parse().expect("fourcc")).collect(),
+        compatible_brands: ["isom", "iso2", "avc1", "mp41"]
+            .iter()
+            .map(|b| b.parse().expect("fourcc"))
+            .collect(),
         timescale: MOVIE_TIMESCALE,
     };
     let mut writer = ::mp4::Mp4Writer::write_start(std::io::BufWriter::new(file), &mp4_config)
@@ -161,18 +182,26 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
             is_sync,
             bytes: bytes::Bytes::from(bytes),
         };
-        writer.write_sample(1, &sample).map_err(|e| mp4_err(path, e))?;
+        writer
+            .write_sample(1, &sample)
+            .map_err(|e| mp4_err(path, e))?;
     }
     writer.write_end().map_err(|e| mp4_err(path, e))?;
     use std::io::Write;
-    writer.into_writer().flush().map_err(|e| Error::io(&tmp, e))?;
+    writer
+        .into_writer()
+        .flush()
+        .map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
-fn open_video_track(path: &Path) -> Result<(::mp4::Mp4Reader<std::io::BufReader<std::fs::File>>, u32)> {
+fn open_video_track(
+    path: &Path,
+) -> Result<(::mp4::Mp4Reader<std::io::BufReader<std::fs::File>>, u32)> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let size = f.metadata().map_err(|e| Error::io(path, e))?.len();
-    let reader = ::mp4::Mp4Reader::read_header(std::io::BufReader::new(f), size).map_err(|e| mp4_err(path, e))?;
+    let reader = ::mp4::Mp4Reader::read_header(std::io::BufReader::new(f), size)
+        .map_err(|e| mp4_err(path, e))?;
     let track = reader
         .tracks()
         .iter()
@@ -199,8 +228,14 @@ pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
     let (mut reader, id) = open_video_track(path)?;
     let (sps, pps, n) = {
         let t = &reader.tracks()[&id];
-        let sps = t.sequence_parameter_set().map_err(|e| mp4_err(path, e))?.to_vec();
-        let pps = t.picture_parameter_set().map_err(|e| mp4_err(path, e))?.to_vec();
+        let sps = t
+            .sequence_parameter_set()
+            .map_err(|e| mp4_err(path, e))?
+            .to_vec();
+        let pps = t
+            .picture_parameter_set()
+            .map_err(|e| mp4_err(path, e))?
+            .to_vec();
         (sps, pps, t.sample_count())
     };
     let mut dec = openh264::decoder::Decoder::new().map_err(h264_err)?;
@@ -228,7 +263,10 @@ pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
         while b.len() >= 4 {
             let len = u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize;
             if len > b.len() - 4 {
-                return Err(Error::msg(format!("{}: sample {i} has a NAL past its end", path.display())));
+                return Err(Error::msg(format!(
+                    "{}: sample {i} has a NAL past its end",
+                    path.display()
+                )));
             }
             packet.extend_from_slice(&start);
             packet.extend_from_slice(&b[4..4 + len]);
@@ -264,7 +302,11 @@ mod tests {
             .map(|t| {
                 RgbImage::from_fn(w, h, |x, y| {
                     let s = (x + 2 * t as u32) as f32 / (w + 2 * n as u32) as f32;
-                    image::Rgb([(s * 220.0) as u8, (y * 200 / h) as u8 + 20, (100 + 8 * t as u32) as u8])
+                    image::Rgb([
+                        (s * 220.0) as u8,
+                        (y * 200 / h) as u8 + 20,
+                        (100 + 8 * t as u32) as u8,
+                    ])
                 })
             })
             .collect()
@@ -281,7 +323,11 @@ mod tests {
         assert!((info.fps - 8.0).abs() < 0.01, "fps {}", info.fps);
         let back = read_mp4_frames(&path).unwrap();
         assert_eq!(back.len(), 13);
-        let worst = frames.iter().zip(&back).map(|(a, b)| psnr(a, b)).fold(f64::INFINITY, f64::min);
+        let worst = frames
+            .iter()
+            .zip(&back)
+            .map(|(a, b)| psnr(a, b))
+            .fold(f64::INFINITY, f64::min);
         assert!(worst > 32.0, "worst-frame PSNR {worst:.1} dB too low");
         // No temporary file is left behind.
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
@@ -294,9 +340,15 @@ mod tests {
         write_mp4(&path, &moving_gradient(3, 33, 17), 3.0).unwrap();
         let info = mp4_info(&path).unwrap();
         assert_eq!((info.width, info.height), (34, 18));
-        assert!(write_mp4(&path, &[], 8.0).unwrap_err().to_string().contains("no frames"));
+        assert!(write_mp4(&path, &[], 8.0)
+            .unwrap_err()
+            .to_string()
+            .contains("no frames"));
         let mixed = vec![RgbImage::new(8, 8), RgbImage::new(10, 8)];
-        assert!(write_mp4(&path, &mixed, 8.0).unwrap_err().to_string().contains("frame 1 is 10x8"));
+        assert!(write_mp4(&path, &mixed, 8.0)
+            .unwrap_err()
+            .to_string()
+            .contains("frame 1 is 10x8"));
         assert!(write_mp4(&path, &moving_gradient(1, 8, 8), 0.0).is_err());
     }
 }

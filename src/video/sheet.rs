@@ -14,10 +14,20 @@ const LABEL: Rgb<u8> = Rgb([255, 210, 80]);
 
 /// Draws `text` with its top-left corner at (x, y); characters without a glyph print as '?'.
 /// Returns the x after the last character.
-pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, color: Rgb<u8>) -> u32 {
+pub fn draw_text(
+    img: &mut RgbImage,
+    x: u32,
+    y: u32,
+    text: &str,
+    scale: u32,
+    color: Rgb<u8>,
+) -> u32 {
     let mut cx = x;
     for ch in text.chars() {
-        let glyph = font8x8::BASIC_FONTS.get(ch).or_else(|| font8x8::BASIC_FONTS.get('?')).unwrap_or([0; 8]);
+        let glyph = font8x8::BASIC_FONTS
+            .get(ch)
+            .or_else(|| font8x8::BASIC_FONTS.get('?'))
+            .unwrap_or([0; 8]);
         for (row, bits) in glyph.iter().enumerate() {
             for col in 0..8u32 {
                 if bits & (1 << col) == 0 {
@@ -41,6 +51,10 @@ pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, col
 
 /// Greedy word wrap to at most `cols` characters per line.
 fn wrap(text: &str, cols: usize) -> Vec<String> {
+    // Lines that fit keep their spacing (aligned action tables).
+    if text.chars().count() <= cols {
+        return vec![text.to_string()];
+    }
     let mut lines = Vec::new();
     let mut cur = String::new();
     for word in text.split_whitespace() {
@@ -85,7 +99,9 @@ pub fn contact_sheet(s: &ContactSheet<'_>) -> RgbImage {
         .chain(picked.into_iter().map(|(i, f)| (format!("t{i}"), f)))
         .collect();
     let tile_h = tiles.iter().map(|(_, t)| t.height()).max().unwrap_or(0);
-    let width = tiles.iter().map(|(_, t)| t.width()).sum::<u32>() + GAP * (tiles.len() as u32 - 1) + 2 * MARGIN;
+    let width = tiles.iter().map(|(_, t)| t.width()).sum::<u32>()
+        + GAP * (tiles.len() as u32 - 1)
+        + 2 * MARGIN;
     let scale = if tile_h >= 192 { 2 } else { 1 };
     let line_h = GLYPH_PX * scale + 4;
     let cols = ((width - 2 * MARGIN) / (GLYPH_PX * scale)).max(8) as usize;
@@ -123,7 +139,10 @@ mod tests {
 
     #[test]
     fn wraps_words_and_long_tokens() {
-        assert_eq!(wrap("pick up the coke can", 10), vec!["pick up", "the coke", "can"]);
+        assert_eq!(
+            wrap("pick up the coke can", 10),
+            vec!["pick up", "the coke", "can"]
+        );
         assert_eq!(wrap("abcdefghijkl", 5), vec!["abcde", "fghij", "kl"]);
         assert_eq!(wrap("", 5), vec![""]);
     }
@@ -131,9 +150,16 @@ mod tests {
     #[test]
     fn sheet_has_tiles_and_text() {
         let obs = RgbImage::from_pixel(32, 32, Rgb([255, 0, 0]));
-        let frames: Vec<RgbImage> = (0..5).map(|_| RgbImage::from_pixel(32, 32, Rgb([0, 0, 255]))).collect();
+        let frames: Vec<RgbImage> = (0..5)
+            .map(|_| RgbImage::from_pixel(32, 32, Rgb([0, 0, 255])))
+            .collect();
         let caption = vec!["pick up the coke can".to_string()];
-        let img = contact_sheet(&ContactSheet { observation: &obs, frames: &frames, every: 2, caption: &caption });
+        let img = contact_sheet(&ContactSheet {
+            observation: &obs,
+            frames: &frames,
+            every: 2,
+            caption: &caption,
+        });
         // obs + frames 0, 2, 4 => 4 tiles.
         assert_eq!(img.width(), 4 * 32 + 3 * GAP + 2 * MARGIN);
         let tile_y = MARGIN + GLYPH_PX + 4 + 1;

@@ -206,6 +206,10 @@ pub struct TransformerConfig {
     pub attention: AttentionMode,
     #[serde(default)]
     pub objective: Objective,
+    /// eps of the output-head LayerNorms (`norm_out.norm`, `action_norm_out.norm`). None = `norm_eps`
+    /// (diffusers); the released SAT `FinalLayerMixin_withact` uses 1e-6.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_norm_eps: Option<f64>,
 }
 
 impl Default for TransformerConfig {
@@ -230,6 +234,11 @@ impl TransformerConfig {
         self.latent_frames()
             * (self.sample_height / self.patch_size)
             * (self.sample_width / self.patch_size)
+    }
+
+    /// eps of the output-head LayerNorms.
+    pub fn final_norm_eps(&self) -> f64 {
+        self.final_norm_eps.unwrap_or(self.norm_eps)
     }
 
     /// Whether the action modality is present.
@@ -279,7 +288,7 @@ impl TransformerConfig {
             ("sample_height", self.sample_height),
             ("sample_width", self.sample_width),
         ] {
-            if v == 0 || v % self.patch_size != 0 {
+            if v == 0 || !v.is_multiple_of(self.patch_size) {
                 return Err(Error::field(
                     f(name),
                     v,
@@ -288,7 +297,7 @@ impl TransformerConfig {
             }
         }
         if self.sample_frames == 0
-            || (self.sample_frames - 1) % self.temporal_compression_ratio != 0
+            || !(self.sample_frames - 1).is_multiple_of(self.temporal_compression_ratio)
         {
             let k = self.temporal_compression_ratio;
             let lo = (self.sample_frames.saturating_sub(1) / k) * k + 1;
@@ -340,7 +349,7 @@ impl TransformerConfig {
                 "a value in [0, 1)",
             ));
         }
-        if self.use_rotary_positional_embeddings && self.attention_head_dim % 8 != 0 {
+        if self.use_rotary_positional_embeddings && !self.attention_head_dim.is_multiple_of(8) {
             return Err(Error::field(
                 f("attention_head_dim"),
                 self.attention_head_dim,

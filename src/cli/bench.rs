@@ -1,0 +1,152 @@
+//! `videovla bench <what>`: timings and peak memory of one component, printed as one JSON line
+//! per case so `scripts/bench_torch.py compare` can alternate them with the PyTorch reference.
+
+use super::GlobalOpts;
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use std::path::PathBuf;
+use std::time::Instant;
+use videovla::models::vae::{gaussian_noise, AutoencoderKLCogVideoX};
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub cmd: BenchCmd,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCmd {
+    /// VAE decode of N latent frames at a square latent size (what the policy does per step).
+    Vae(VaeBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct VaeBenchArgs {
+    /// diffusers `vae/` directory (`scripts/bench_torch.py make-model` writes the mid-size one).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Latent frame counts to decode, one case each.
+    #[arg(long, value_delimiter = ',', default_value = "4,13")]
+    pub latents: Vec<usize>,
+    /// Latent height = width.
+    #[arg(long, default_value_t = 32)]
+    pub size: usize,
+    /// Timed runs per case (after `--warmup` untimed ones).
+    #[arg(long, default_value_t = 1)]
+    pub repeats: usize,
+    #[arg(long, default_value_t = 0)]
+    pub warmup: usize,
+    /// Worker threads (sets RAYON_NUM_THREADS before any work starts).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Seed of the random latents.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
+    match a.cmd {
+        BenchCmd::Vae(x) => run_vae(g, x),
+    }
+}
+
+/// A field of /proc/self/status in MiB (Linux; None elsewhere).
+fn proc_status_mib(field: &str) -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// User + system CPU seconds of this process so far (Linux; clock ticks at the usual 100 Hz).
+fn cpu_seconds() -> f64 {
+    const TICKS_PER_S: f64 = 100.0;
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = s.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (tick(11) + tick(12)) / TICKS_PER_S
+}
+
+/// Resets the peak-RSS counter (VmHWM) so each case reports its own peak (Linux >= 4.0).
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+fn run_vae(g: &GlobalOpts, a: VaeBenchArgs) -> Result<()> {
+    if let Some(n) = a.threads {
+        // Read by rayon's global pool and candle's gemm on first use; nothing has run yet.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    anyhow::ensure!(a.repeats >= 1, "--repeats must be >= 1");
+    let rt = g.runtime()?;
+    let t_load = Instant::now();
+    let vae = AutoencoderKLCogVideoX::load(&a.model, rt.dtype, &rt.device)
+        .with_context(|| format!("loading VAE {}", a.model.display()))?;
+    let load_s = t_load.elapsed().as_secs_f64();
+    let threads = candle_core::utils::get_num_threads();
+    for &t in &a.latents {
+        let shape = [1, vae.cfg.latent_channels, t, a.size, a.size];
+        let z = gaussian_noise(&shape, a.seed)?;
+        reset_peak_rss();
+        let rss_before = proc_status_mib("VmRSS:").unwrap_or(f64::NAN);
+        for _ in 0..a.warmup {
+            vae.decode(&z)?;
+        }
+        let mut times = Vec::with_capacity(a.repeats);
+        let mut cpu = Vec::with_capacity(a.repeats);
+        let mut out_shape = Vec::new();
+        for _ in 0..a.repeats {
+            let c0 = cpu_seconds();
+            let t0 = Instant::now();
+            let y = vae.decode(&z)?;
+            // Force completion on asynchronous devices.
+            let _ = y.flatten_all()?.narrow(0, 0, 1)?.to_vec1::<f32>().ok();
+            times.push(t0.elapsed().as_secs_f64());
+            cpu.push(cpu_seconds() - c0);
+            out_shape = y.dims().to_vec();
+        }
+        let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
+        let med = median(&mut times.clone());
+        tracing::info!(
+            "vae decode {t} latents {0}x{0}: median {med:.2} s, peak RSS {peak:.0} MiB",
+            a.size
+        );
+        let line = serde_json::json!({
+            "impl": "candle",
+            "case": format!("decode_t{t}_{}x{}", a.size, a.size),
+            "latents": t,
+            "size": a.size,
+            "out_shape": out_shape,
+            "threads": threads,
+            "device": rt.spec.to_string(),
+            "dtype": videovla::device::dtype_name(rt.dtype),
+            "times_s": times,
+            "median_s": med,
+            "cpu_s": cpu,
+            "load_s": load_s,
+            "rss_before_mib": rss_before,
+            "peak_rss_mib": peak,
+        });
+        // The bench's result is its stdout (one JSON line per case).
+        println!("{line}");
+    }
+    Ok(())
+}

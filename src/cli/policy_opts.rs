@@ -1,0 +1,90 @@
+//! Option groups shared by `predict`, `imagine` (and later `serve`): where the checkpoint and
+//! its components are, and how to sample.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+use videovla::diffusion::{CfgMode, SamplerKind, SamplerOverrides};
+use videovla::pipeline::{Bundle, BundleOverrides};
+
+/// Checkpoint and component locations.
+#[derive(Args, Debug, Clone)]
+pub struct CheckpointOpts {
+    /// A videovla checkpoint directory (config.json + model.safetensors + norm_stats.json), or a
+    /// released SAT checkpoint (`pretrain_ckpt_light.pt` or a SAT directory).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Config preset or file to use instead of the checkpoint's (needed for SAT checkpoints
+    /// that are not the 5B release; default there: videovla-5b).
+    #[arg(long)]
+    pub config: Option<String>,
+    /// Override a config field, e.g. `--set diffusion.num_inference_steps=10` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// T5 encoder: local `text_encoder/` directory or hub id (overrides the config).
+    #[arg(long)]
+    pub text_encoder: Option<String>,
+    /// Tokenizer: `spiece.model`, `tokenizer.json`, a directory holding either, or a hub id.
+    #[arg(long)]
+    pub tokenizer: Option<String>,
+    /// VAE: local `vae/` directory or hub id (overrides the config).
+    #[arg(long)]
+    pub vae: Option<String>,
+    /// Directory of cached instruction embeddings (created if missing).
+    #[arg(long)]
+    pub text_cache: Option<PathBuf>,
+}
+
+impl CheckpointOpts {
+    pub fn open(&self) -> Result<Bundle> {
+        let o = BundleOverrides {
+            config: self.config.clone(),
+            set: self.set.clone(),
+            text_encoder: self.text_encoder.clone(),
+            tokenizer: self.tokenizer.clone(),
+            vae: self.vae.clone(),
+        };
+        Bundle::open(&self.checkpoint, &o).with_context(|| format!("opening checkpoint {}", self.checkpoint.display()))
+    }
+}
+
+/// Sampling options (defaults come from the checkpoint's `diffusion` config section).
+#[derive(Args, Debug, Clone)]
+pub struct SampleOpts {
+    /// Sampler: ddim or dpmpp2m-sde (the released one).
+    #[arg(long)]
+    pub sampler: Option<String>,
+    /// Denoising steps.
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Classifier-free guidance scale.
+    #[arg(long)]
+    pub cfg_scale: Option<f64>,
+    /// Guidance schedule: dynamic (released), constant, or none (one model call per step).
+    #[arg(long)]
+    pub cfg: Option<String>,
+    /// DDIM eta (0 = deterministic).
+    #[arg(long)]
+    pub eta: Option<f64>,
+    /// Seed for every random draw (observation posterior sample and sampler noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Robot id for the robot embedding (the released script passes 7).
+    #[arg(long, default_value_t = videovla::pipeline::RELEASED_ROBOT_ID)]
+    pub robot_id: u32,
+    /// Latent frames to imagine, including the observation frame (13 = 49 video frames, the
+    /// release; 4 or 7 for the paper's shorter-horizon ablations).
+    #[arg(long)]
+    pub future_latents: Option<usize>,
+}
+
+impl SampleOpts {
+    pub fn overrides(&self) -> Result<SamplerOverrides> {
+        let sampler = self.sampler.as_deref().map(str::parse::<SamplerKind>).transpose()?;
+        let cfg = self.cfg.as_deref().map(str::parse::<CfgMode>).transpose()?;
+        if self.steps == Some(0) {
+            bail!("--steps must be at least 1");
+        }
+        Ok(SamplerOverrides { sampler, steps: self.steps, cfg_scale: self.cfg_scale, cfg, eta: self.eta })
+    }
+}

@@ -1,0 +1,100 @@
+//! `videovla stats --data DIR --dataset NAME --output norm_stats.json`: action statistics of a
+//! dataset after its OXE standardisation (OpenVLA `dataset_statistics.json` layout).
+
+use super::GlobalOpts;
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+use videovla::data::registry::Registry;
+use videovla::data::rlds::ReadOptions;
+use videovla::data::source::OpenedDataset;
+use videovla::data::stats::{compute_stats, read_norm_stats, write_norm_stats, NormStats};
+use videovla::data::tfrecord::OnCorrupt;
+use videovla::data::transforms::ActionOrder;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum OrderArg {
+    /// [xyz, rpy, gripper] (OpenVLA/Octo; default).
+    TranslationFirst,
+    /// [rpy, xyz, gripper] (the paper's wording).
+    RotationFirst,
+}
+
+#[derive(Args, Debug)]
+pub struct StatsArgs {
+    /// Dataset directory: a TFDS version dir, its parent, a data dir holding <name>/<version>,
+    /// or a LeRobot root (meta/info.json).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Registry name or alias (fractal20220817_data, bridge_orig, bridge, lerobot, or yours).
+    #[arg(long)]
+    pub dataset: String,
+    /// Where to write the statistics (merged into an existing file of the same layout).
+    #[arg(long, default_value = "norm_stats.json")]
+    pub output: PathBuf,
+    /// Extra dataset configs (JSON, same shape as the built-in registry).
+    #[arg(long)]
+    pub registry: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "translation-first")]
+    pub action_order: OrderArg,
+    /// Skip corrupt TFRecords (logged with shard and offset) instead of failing.
+    #[arg(long)]
+    pub skip_corrupt: bool,
+    /// Only the first N episodes.
+    #[arg(long)]
+    pub max_episodes: Option<usize>,
+}
+
+pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
+    let registry = match &a.registry {
+        Some(p) => Registry::with_file(p)?,
+        None => Registry::builtin(),
+    };
+    let opts = ReadOptions {
+        verify_crc: true,
+        on_corrupt: if a.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail },
+    };
+    let ds = OpenedDataset::open(&a.data, &a.dataset, &registry, opts)
+        .with_context(|| format!("opening {} as `{}`", a.data.display(), a.dataset))?;
+    let order = match a.action_order {
+        OrderArg::TranslationFirst => ActionOrder::TranslationFirst,
+        OrderArg::RotationFirst => ActionOrder::RotationFirst,
+    };
+    let n = a.max_episodes.map_or(ds.num_episodes(), |m| m.min(ds.num_episodes()));
+    let bar = if g.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(n as u64)
+    };
+    let mut episodes = Vec::with_capacity(n);
+    for i in 0..n {
+        let (_, std) = ds.episode(i)?;
+        episodes.push(
+            std.actions
+                .into_iter()
+                .map(|mut x| {
+                    order.apply(&mut x);
+                    x
+                })
+                .collect::<Vec<_>>(),
+        );
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let st = compute_stats(&episodes, order)?;
+    let mut all: NormStats = if a.output.is_file() {
+        read_norm_stats(&a.output)?
+    } else {
+        NormStats::new()
+    };
+    tracing::info!(
+        "{}: {} trajectories, {} transitions -> {}",
+        ds.name,
+        st.num_trajectories,
+        st.num_transitions,
+        a.output.display()
+    );
+    all.insert(ds.name.clone(), st);
+    write_norm_stats(&a.output, &all)?;
+    Ok(())
+}
