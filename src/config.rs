@@ -275,21 +275,21 @@ impl Config {
                 "\"v_prediction\"",
             ));
         }
-        if !(d.snr_shift_scale > 0.0) {
+        if d.snr_shift_scale.is_nan() || d.snr_shift_scale <= 0.0 {
             return Err(Error::field(
                 "diffusion.snr_shift_scale",
                 d.snr_shift_scale,
                 "a positive number",
             ));
         }
-        if !(d.cfg_scale >= 0.0 && d.cfg_scale.is_finite()) {
+        if !d.cfg_scale.is_finite() || d.cfg_scale < 0.0 {
             return Err(Error::field(
                 "diffusion.cfg_scale",
                 d.cfg_scale,
                 "a finite number >= 0",
             ));
         }
-        if !(self.vae.scaling_factor > 0.0) {
+        if self.vae.scaling_factor.is_nan() || self.vae.scaling_factor <= 0.0 {
             return Err(Error::field(
                 "vae.scaling_factor",
                 self.vae.scaling_factor,

@@ -36,21 +36,6 @@ pub fn did_you_mean<'a, I: IntoIterator<Item = &'a str>>(
         .map(|(_, c)| c)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn suggests_close_names_only() {
-        assert_eq!(edit_distance("kitten", "sitting"), 3);
-        let keys = ["num_layers", "num_attention_heads", "patch_size"];
-        assert_eq!(did_you_mean("num_layerz", keys), Some("num_layers"));
-        assert_eq!(did_you_mean("fractal", ["fractal20220817_data", "bridge"]), Some("fractal20220817_data"));
-        assert_eq!(did_you_mean("xyz", ["fractal20220817_data", "bridge"]), None);
-        assert_eq!(did_you_mean("zzzzzz", keys), None);
-    }
-}
-
 /// Peak resident set size of this process in bytes (`VmHWM` of /proc/self/status; None where
 /// that file does not exist).
 pub fn peak_rss_bytes() -> Option<u64> {
@@ -73,5 +58,20 @@ pub fn human_bytes(n: u64) -> String {
         format!("{n} B")
     } else {
         format!("{v:.2} {}", UNITS[u])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn suggests_close_names_only() {
+        assert_eq!(edit_distance("kitten", "sitting"), 3);
+        let keys = ["num_layers", "num_attention_heads", "patch_size"];
+        assert_eq!(did_you_mean("num_layerz", keys), Some("num_layers"));
+        assert_eq!(did_you_mean("fractal", ["fractal20220817_data", "bridge"]), Some("fractal20220817_data"));
+        assert_eq!(did_you_mean("xyz", ["fractal20220817_data", "bridge"]), None);
+        assert_eq!(did_you_mean("zzzzzz", keys), None);
     }
 }

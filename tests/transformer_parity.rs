@@ -152,6 +152,8 @@ fn released_sat_dit_parity_video_and_action() {
     for (name, c) in cases("transformer_release") {
         let ckpt = fixture("transformer_release").join(c["checkpoint"].as_str().unwrap());
         let io = load_tensors(&fixture("transformer_release").join(c["io"].as_str().unwrap()));
+        let insp = videovla::checkpoint::inspect(&ckpt).unwrap();
+        assert_eq!(insp.num_params() as u64, c["num_params"].as_u64().unwrap());
         let dit = load(&ckpt, &release_opts(), DType::F32, &dev).unwrap();
         let mut inp = DitInputs::new(
             &io["noisy_latents"],
@@ -409,4 +411,33 @@ fn diffusers_learned_pos_embedding_is_resampled_to_a_new_grid() {
     inp.image_latents = Some(&img);
     inp.actions = Some(&a);
     assert_eq!(dit.forward(&inp).unwrap().video.dims(), &[1, 3, 4, 8, 12]);
+}
+
+/// Informal timing of one DiT forward: `VIDEOVLA_BENCH_DIT=DIR` (a diffusers transformer dir
+/// with `in.safetensors` beside `model/`), run with `--ignored bench_dit --nocapture`.
+#[test]
+#[ignore]
+fn bench_dit_forward() {
+    let Ok(dir) = std::env::var("VIDEOVLA_BENCH_DIT") else {
+        return;
+    };
+    let dir = std::path::PathBuf::from(dir);
+    let dev = Device::Cpu;
+    let dit = load(&dir.join("model"), &LoadOptions::default(), DType::F32, &dev).unwrap();
+    let io = load_tensors(&dir.join("in.safetensors"));
+    let inp = DitInputs::new(
+        &io["hidden_states"],
+        &io["encoder_hidden_states"],
+        &io["timestep"],
+    );
+    dit.forward(&inp).unwrap();
+    let mut ts: Vec<f64> = (0..3)
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            dit.forward(&inp).unwrap();
+            t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    ts.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    println!("videovla {:.3}", ts[1]);
 }

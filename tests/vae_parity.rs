@@ -29,6 +29,7 @@ fn case(
 fn check(what: &str, got: &Tensor, want: &Tensor) {
     assert_eq!(got.dims(), want.dims(), "{what}: shape");
     let r = rel_l2(got, want);
+    eprintln!("{what}: rel-L2 {r:.2e}");
     assert!(
         r <= TOL,
         "{what}: rel-L2 {r:.3e} > {TOL:e} (max |d| {:.3e})",
@@ -353,4 +354,23 @@ fn cli_vae_encode_and_decode() {
     assert!(!o.status.success());
     let e = common::stderr(&o);
     assert!(e.contains("nearest valid: 5"), "{e}");
+}
+
+/// f16 on the CPU takes the candle-op path (no fast kernels): close to the f32 reference.
+#[test]
+fn f16_generic_path_is_close() {
+    let (_, t, _) = case("encode_a_17");
+    let model = fixture("models/vae-tiny");
+    let vae = AutoencoderKLCogVideoX::load(&model, DType::F16, &Device::Cpu).unwrap();
+    let mean = vae.encode(&t["inputs.sample"]).unwrap().mean;
+    assert_eq!(mean.dtype(), DType::F16);
+    let r = rel_l2(
+        &mean.to_dtype(DType::F32).unwrap(),
+        &t["outputs.latent_mean"],
+    );
+    assert!(r < 2e-2, "f16 encode rel-L2 {r:.3e}");
+    let (_, t, _) = case("decode_a_4");
+    let y = vae.decode(&t["inputs.z"]).unwrap();
+    let r = rel_l2(&y.to_dtype(DType::F32).unwrap(), &t["outputs.sample"]);
+    assert!(r < 2e-2, "f16 decode rel-L2 {r:.3e}");
 }

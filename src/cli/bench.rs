@@ -18,6 +18,10 @@ pub struct BenchArgs {
 pub enum BenchCmd {
     /// VAE decode of N latent frames at a square latent size (what the policy does per step).
     Vae(VaeBenchArgs),
+    /// Training windows/s from a robot dataset (RLDS shards or LeRobot) on the loader pool.
+    Data(super::bench_data::DataBenchArgs),
+    /// One control step (T5, VAE encode, DiT sampling, optional decode) on a random-weight bundle.
+    Predict(super::bench_predict::PredictBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -47,6 +51,8 @@ pub struct VaeBenchArgs {
 pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
     match a.cmd {
         BenchCmd::Vae(x) => run_vae(g, x),
+        BenchCmd::Data(x) => super::bench_data::run_data(g, x),
+        BenchCmd::Predict(x) => super::bench_predict::run_predict(g, x),
     }
 }
 

@@ -5,6 +5,8 @@ use clap::{Args, Parser, Subcommand};
 use videovla::device::{parse_dtype, DeviceSpec};
 
 mod bench;
+mod bench_data;
+mod bench_predict;
 mod component;
 mod component_t5;
 mod component_transformer;
@@ -157,5 +159,55 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Tokenize(a) => tokenize::run(&cli.global, a),
         Command::EncodeText(a) => encode_text::run(&cli.global, a),
         Command::Schedule(a) => schedule::run(&cli.global, a),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+
+    fn check(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+        if cmd.get_about().is_none() && !path.is_empty() {
+            missing.push(format!("`{path}` has no description"));
+        }
+        for a in cmd.get_arguments() {
+            let id = a.get_id().as_str();
+            if id == "help" || id == "version" {
+                continue;
+            }
+            if a.get_help().is_none() && a.get_long_help().is_none() {
+                missing.push(format!("`{path} --{id}` has no help text"));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            if sub.get_name() == "help" {
+                continue;
+            }
+            check(sub, &format!("{path} {}", sub.get_name()).trim().to_string(), missing);
+        }
+    }
+
+    #[test]
+    fn every_subcommand_and_option_is_documented() {
+        let cmd = Cli::command();
+        cmd.clone().debug_assert();
+        let mut missing = Vec::new();
+        check(&cmd, "", &mut missing);
+        assert!(missing.is_empty(), "undocumented CLI items:\n{}", missing.join("\n"));
+    }
+
+    #[test]
+    fn every_subcommand_has_work_to_do() {
+        // A command group without subcommands would be a command that does nothing.
+        fn walk(c: &clap::Command) {
+            for s in c.get_subcommands() {
+                if s.is_subcommand_required_set() || s.get_subcommands().next().is_some() {
+                    assert!(s.get_subcommands().any(|x| x.get_name() != "help"), "`{}` has no subcommands", s.get_name());
+                }
+                walk(s);
+            }
+        }
+        walk(&Cli::command());
     }
 }

@@ -52,7 +52,11 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
     };
     let opts = ReadOptions {
         verify_crc: true,
-        on_corrupt: if a.skip_corrupt { OnCorrupt::Skip } else { OnCorrupt::Fail },
+        on_corrupt: if a.skip_corrupt {
+            OnCorrupt::Skip
+        } else {
+            OnCorrupt::Fail
+        },
     };
     let ds = OpenedDataset::open(&a.data, &a.dataset, &registry, opts)
         .with_context(|| format!("opening {} as `{}`", a.data.display(), a.dataset))?;
@@ -60,7 +64,9 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
         OrderArg::TranslationFirst => ActionOrder::TranslationFirst,
         OrderArg::RotationFirst => ActionOrder::RotationFirst,
     };
-    let n = a.max_episodes.map_or(ds.num_episodes(), |m| m.min(ds.num_episodes()));
+    let n = a
+        .max_episodes
+        .map_or(ds.num_episodes(), |m| m.min(ds.num_episodes()));
     let bar = if g.quiet {
         indicatif::ProgressBar::hidden()
     } else {

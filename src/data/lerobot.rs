@@ -67,7 +67,12 @@ fn column<'a>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRe
         Error::msg(format!(
             "{}: no column `{name}`; columns: {}",
             path.display(),
-            b.schema().fields().iter().map(|f| f.name().as_str()).collect::<Vec<_>>().join(", ")
+            b.schema()
+                .fields()
+                .iter()
+                .map(|f| f.name().as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         ))
     })
 }
@@ -75,7 +80,9 @@ fn column<'a>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRe
 /// Integers of an int column (any width).
 fn ints(a: &ArrayRef, what: &str) -> Result<Vec<i64>> {
     let c = arrow_cast(a, &DataType::Int64, what)?;
-    Ok(c.as_primitive::<arrow_array::types::Int64Type>().values().to_vec())
+    Ok(c.as_primitive::<arrow_array::types::Int64Type>()
+        .values()
+        .to_vec())
 }
 
 fn arrow_cast(a: &ArrayRef, to: &DataType, what: &str) -> Result<ArrayRef> {
@@ -85,11 +92,36 @@ fn arrow_cast(a: &ArrayRef, to: &DataType, what: &str) -> Result<ArrayRef> {
         (x, y) if x == y => a.clone(),
         (_, DataType::Int64) => {
             let v: Vec<i64> = match a.data_type() {
-                DataType::Int32 => a.as_primitive::<Int32Type>().values().iter().map(|&x| x.into()).collect(),
-                DataType::Int16 => a.as_primitive::<Int16Type>().values().iter().map(|&x| x.into()).collect(),
-                DataType::Int8 => a.as_primitive::<Int8Type>().values().iter().map(|&x| x.into()).collect(),
-                DataType::UInt8 => a.as_primitive::<UInt8Type>().values().iter().map(|&x| x.into()).collect(),
-                DataType::UInt32 => a.as_primitive::<UInt32Type>().values().iter().map(|&x| x.into()).collect(),
+                DataType::Int32 => a
+                    .as_primitive::<Int32Type>()
+                    .values()
+                    .iter()
+                    .map(|&x| x.into())
+                    .collect(),
+                DataType::Int16 => a
+                    .as_primitive::<Int16Type>()
+                    .values()
+                    .iter()
+                    .map(|&x| x.into())
+                    .collect(),
+                DataType::Int8 => a
+                    .as_primitive::<Int8Type>()
+                    .values()
+                    .iter()
+                    .map(|&x| x.into())
+                    .collect(),
+                DataType::UInt8 => a
+                    .as_primitive::<UInt8Type>()
+                    .values()
+                    .iter()
+                    .map(|&x| x.into())
+                    .collect(),
+                DataType::UInt32 => a
+                    .as_primitive::<UInt32Type>()
+                    .values()
+                    .iter()
+                    .map(|&x| x.into())
+                    .collect(),
                 DataType::Boolean => (0..n).map(|i| i64::from(a.as_boolean().value(i))).collect(),
                 t => return Err(Error::msg(format!("{what}: expected integers, found {t}"))),
             };
@@ -97,8 +129,18 @@ fn arrow_cast(a: &ArrayRef, to: &DataType, what: &str) -> Result<ArrayRef> {
         }
         (_, DataType::Float32) => {
             let v: Vec<f32> = match a.data_type() {
-                DataType::Float64 => a.as_primitive::<Float64Type>().values().iter().map(|&x| x as f32).collect(),
-                DataType::Float16 => a.as_primitive::<Float16Type>().values().iter().map(|x| x.to_f32()).collect(),
+                DataType::Float64 => a
+                    .as_primitive::<Float64Type>()
+                    .values()
+                    .iter()
+                    .map(|&x| x as f32)
+                    .collect(),
+                DataType::Float16 => a
+                    .as_primitive::<Float16Type>()
+                    .values()
+                    .iter()
+                    .map(|x| x.to_f32())
+                    .collect(),
                 t => return Err(Error::msg(format!("{what}: expected floats, found {t}"))),
             };
             std::sync::Arc::new(arrow_array::Float32Array::from(v))
@@ -114,7 +156,11 @@ fn numeric(a: &ArrayRef, rows: &[usize], float: bool, what: &str) -> Result<(usi
         DataType::FixedSizeList(_, w) => {
             let l = a.as_fixed_size_list();
             let w = *w as usize;
-            (l.values().clone(), w, rows.iter().map(|&r| (r * w, w)).collect())
+            (
+                l.values().clone(),
+                w,
+                rows.iter().map(|&r| (r * w, w)).collect(),
+            )
         }
         DataType::List(_) => {
             let l = a.as_list::<i32>();
@@ -144,18 +190,27 @@ fn numeric(a: &ArrayRef, rows: &[usize], float: bool, what: &str) -> Result<(usi
     let vals: Vec<f64> = if float {
         let c = arrow_cast(&inner, &DataType::Float32, what)?;
         let p = c.as_primitive::<arrow_array::types::Float32Type>();
-        offsets.iter().flat_map(|&(o, w)| (o..o + w).map(|i| f64::from(p.value(i)))).collect()
+        offsets
+            .iter()
+            .flat_map(|&(o, w)| (o..o + w).map(|i| f64::from(p.value(i))))
+            .collect()
     } else {
         let c = arrow_cast(&inner, &DataType::Int64, what)?;
         let p = c.as_primitive::<arrow_array::types::Int64Type>();
-        offsets.iter().flat_map(|&(o, w)| (o..o + w).map(|i| p.value(i) as f64)).collect()
+        offsets
+            .iter()
+            .flat_map(|&(o, w)| (o..o + w).map(|i| p.value(i) as f64))
+            .collect()
     };
     Ok((width, vals))
 }
 
 fn image_bytes(a: &ArrayRef, rows: &[usize], what: &str) -> Result<Vec<Vec<u8>>> {
     let DataType::Struct(_) = a.data_type() else {
-        return Err(Error::msg(format!("{what}: image column is {}, expected struct{{bytes,path}}", a.data_type())));
+        return Err(Error::msg(format!(
+            "{what}: image column is {}, expected struct{{bytes,path}}",
+            a.data_type()
+        )));
     };
     let s = a.as_struct();
     let b = s
@@ -207,7 +262,9 @@ impl LeRobotDataset {
                 let names = ["task", "__index_level_0__"]
                     .iter()
                     .find_map(|n| b.column_by_name(n))
-                    .ok_or_else(|| Error::msg(format!("{}: no task string column", tp.display())))?;
+                    .ok_or_else(|| {
+                        Error::msg(format!("{}: no task string column", tp.display()))
+                    })?;
                 for (i, &ti) in idx.iter().enumerate() {
                     tasks.insert(ti, string_at(names, i));
                 }
@@ -231,8 +288,19 @@ impl LeRobotDataset {
                     let ch = ints(column(&b, "data/chunk_index", &p)?, "data/chunk_index")?;
                     let fi = ints(column(&b, "data/file_index", &p)?, "data/file_index")?;
                     for i in 0..ep.len() {
-                        let file = root.join(fmt_template(&info.data_path, ch[i] as usize, fi[i] as usize, ep[i] as usize));
-                        episodes.insert(ep[i] as usize, EpisodeLoc { file, length: len[i] as usize });
+                        let file = root.join(fmt_template(
+                            &info.data_path,
+                            ch[i] as usize,
+                            fi[i] as usize,
+                            ep[i] as usize,
+                        ));
+                        episodes.insert(
+                            ep[i] as usize,
+                            EpisodeLoc {
+                                file,
+                                length: len[i] as usize,
+                            },
+                        );
                     }
                 }
             }
@@ -242,20 +310,39 @@ impl LeRobotDataset {
                 crate::error::read_to_string(&p)?
                     .lines()
                     .filter(|l| !l.trim().is_empty())
-                    .map(|l| serde_json::from_str(l).map_err(|source| Error::Json { path: p.clone(), source }))
+                    .map(|l| {
+                        serde_json::from_str(l).map_err(|source| Error::Json {
+                            path: p.clone(),
+                            source,
+                        })
+                    })
                     .collect()
             };
             for t in lines("tasks.jsonl")? {
-                tasks.insert(t["task_index"].as_i64().unwrap_or(0), t["task"].as_str().unwrap_or("").to_string());
+                tasks.insert(
+                    t["task_index"].as_i64().unwrap_or(0),
+                    t["task"].as_str().unwrap_or("").to_string(),
+                );
             }
             let chunks = info.chunks_size.unwrap_or(1000);
             for e in lines("episodes.jsonl")? {
                 let ep = e["episode_index"].as_u64().unwrap_or(0) as usize;
                 let file = root.join(fmt_template(&info.data_path, ep / chunks, 0, ep));
-                episodes.insert(ep, EpisodeLoc { file, length: e["length"].as_u64().unwrap_or(0) as usize });
+                episodes.insert(
+                    ep,
+                    EpisodeLoc {
+                        file,
+                        length: e["length"].as_u64().unwrap_or(0) as usize,
+                    },
+                );
             }
         }
-        Ok(Self { root: root.to_path_buf(), info, tasks, episodes })
+        Ok(Self {
+            root: root.to_path_buf(),
+            info,
+            tasks,
+            episodes,
+        })
     }
 
     pub fn num_episodes(&self) -> usize {
@@ -266,7 +353,11 @@ impl LeRobotDataset {
     /// the per-frame task strings are exposed under.
     pub fn episode(&self, i: usize, task_key: &str) -> Result<Episode> {
         let (&ep_idx, loc) = self.episodes.iter().nth(i).ok_or_else(|| {
-            Error::msg(format!("{}: episode {i} out of range ({})", self.root.display(), self.episodes.len()))
+            Error::msg(format!(
+                "{}: episode {i} out of range ({})",
+                self.root.display(),
+                self.episodes.len()
+            ))
         })?;
         let batches = read_batches(&loc.file)?;
         let mut steps: BTreeMap<String, Values> = BTreeMap::new();
@@ -274,7 +365,9 @@ impl LeRobotDataset {
         let mut parts: BTreeMap<String, Vec<Values>> = BTreeMap::new();
         for b in &batches {
             let epcol = ints(column(b, "episode_index", &loc.file)?, "episode_index")?;
-            let rows: Vec<usize> = (0..b.num_rows()).filter(|&r| epcol[r] as usize == ep_idx).collect();
+            let rows: Vec<usize> = (0..b.num_rows())
+                .filter(|&r| epcol[r] as usize == ep_idx)
+                .collect();
             if rows.is_empty() {
                 continue;
             }
@@ -288,7 +381,9 @@ impl LeRobotDataset {
                         }
                         return Err(Error::msg(format!("{what}: unexpected video column")));
                     }
-                    "image" => Values::Images(image_bytes(column(b, name, &loc.file)?, &rows, &what)?),
+                    "image" => {
+                        Values::Images(image_bytes(column(b, name, &loc.file)?, &rows, &what)?)
+                    }
                     "string" => {
                         let c = column(b, name, &loc.file)?;
                         Values::Text(rows.iter().map(|&r| string_at(c, r)).collect())
@@ -296,14 +391,27 @@ impl LeRobotDataset {
                     dt => {
                         let float = dt.starts_with("float");
                         let (w, vals) = numeric(column(b, name, &loc.file)?, &rows, float, &what)?;
-                        let shape = if f.shape.iter().product::<usize>() == w { f.shape.clone() } else { vec![w] };
+                        let shape = if f.shape.iter().product::<usize>() == w {
+                            f.shape.clone()
+                        } else {
+                            vec![w]
+                        };
                         let shape = if shape == [1] { vec![] } else { shape };
                         if dt == "bool" {
-                            Values::Bool { shape, data: vals.iter().map(|&x| x != 0.0).collect() }
+                            Values::Bool {
+                                shape,
+                                data: vals.iter().map(|&x| x != 0.0).collect(),
+                            }
                         } else if float {
-                            Values::F32 { shape, data: vals.iter().map(|&x| x as f32).collect() }
+                            Values::F32 {
+                                shape,
+                                data: vals.iter().map(|&x| x as f32).collect(),
+                            }
                         } else {
-                            Values::I64 { shape, data: vals.iter().map(|&x| x as i64).collect() }
+                            Values::I64 {
+                                shape,
+                                data: vals.iter().map(|&x| x as i64).collect(),
+                            }
                         }
                     }
                 };
@@ -326,10 +434,17 @@ impl LeRobotDataset {
             steps.insert(k, acc);
         }
         if n != loc.length {
-            tracing::warn!("{}: episode {ep_idx} has {n} rows, metadata says {}", loc.file.display(), loc.length);
+            tracing::warn!(
+                "{}: episode {ep_idx} has {n} rows, metadata says {}",
+                loc.file.display(),
+                loc.length
+            );
         }
         if let Some(Values::I64 { data, .. }) = steps.get("task_index") {
-            let t = data.iter().map(|ti| self.tasks.get(ti).cloned().unwrap_or_default()).collect();
+            let t = data
+                .iter()
+                .map(|ti| self.tasks.get(ti).cloned().unwrap_or_default())
+                .collect();
             steps.insert(task_key.to_string(), Values::Text(t));
         }
         for (name, f) in &self.info.features {
@@ -339,12 +454,27 @@ impl LeRobotDataset {
             }
         }
         let mut meta = BTreeMap::new();
-        meta.insert("episode_index".to_string(), Values::I64 { shape: vec![], data: vec![ep_idx as i64] });
-        Ok(Episode { num_steps: n, steps, meta })
+        meta.insert(
+            "episode_index".to_string(),
+            Values::I64 {
+                shape: vec![],
+                data: vec![ep_idx as i64],
+            },
+        );
+        Ok(Episode {
+            num_steps: n,
+            steps,
+            meta,
+        })
     }
 
     /// Features stored as mp4 video (not decodable by this reader).
     pub fn video_keys(&self) -> Vec<&str> {
-        self.info.features.iter().filter(|(_, f)| f.dtype == "video").map(|(k, _)| k.as_str()).collect()
+        self.info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
+            .map(|(k, _)| k.as_str())
+            .collect()
     }
 }

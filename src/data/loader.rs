@@ -103,7 +103,7 @@ impl Planner {
             rng: Rng::new(seed),
             weights: weights.iter().map(|w| w / total).collect(),
             orders: sizes.iter().map(|_| Vec::new()).collect(),
-            cursors: sizes.iter().map(|&n| n).collect(),
+            cursors: sizes.to_vec(),
         }
     }
     fn next(&mut self, sizes: &[usize]) -> Job {
@@ -125,7 +125,11 @@ impl Planner {
         }
         let episode = self.orders[ds][self.cursors[ds]];
         self.cursors[ds] += 1;
-        Job { ds, episode, seed: self.rng.next_u64() }
+        Job {
+            ds,
+            episode,
+            seed: self.rng.next_u64(),
+        }
     }
 }
 
@@ -181,11 +185,20 @@ impl Loader {
         cfg: &LoaderConfig,
     ) -> Result<Self> {
         spec.validate()?;
-        if mix.is_empty() || mix.iter().any(|m| m.weight.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)) {
-            return Err(Error::msg("mixture needs at least one dataset, every weight > 0"));
+        if mix.is_empty()
+            || mix
+                .iter()
+                .any(|m| m.weight.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater))
+        {
+            return Err(Error::msg(
+                "mixture needs at least one dataset, every weight > 0",
+            ));
         }
         if let Some(m) = mix.iter().find(|m| m.dataset.num_episodes() == 0) {
-            return Err(Error::msg(format!("dataset `{}` has no episodes", m.dataset.name)));
+            return Err(Error::msg(format!(
+                "dataset `{}` has no episodes",
+                m.dataset.name
+            )));
         }
         let workers = cfg.workers.max(1);
         let per_worker = cfg.buffer.max(1).div_ceil(workers);
@@ -238,10 +251,12 @@ impl Loader {
     /// The planned (dataset index, episode) sequence for `seed` (for inspection and tests).
     pub fn plan(seed: u64, sizes: &[usize], weights: &[f64], n: usize) -> Vec<(usize, usize)> {
         let mut p = Planner::new(seed, sizes, weights);
-        (0..n).map(|_| {
-            let j = p.next(sizes);
-            (j.ds, j.episode)
-        }).collect()
+        (0..n)
+            .map(|_| {
+                let j = p.next(sizes);
+                (j.ds, j.episode)
+            })
+            .collect()
     }
 }
 

@@ -140,7 +140,14 @@ mod tests {
         let (name, c) = r.get("rt1").unwrap();
         assert_eq!(name, "fractal20220817_data");
         assert_eq!(c.fps, Some(3.0));
-        assert!(r.get("bridge_orig").unwrap().1.transform_spec().unwrap().drop_first);
+        assert!(
+            r.get("bridge_orig")
+                .unwrap()
+                .1
+                .transform_spec()
+                .unwrap()
+                .drop_first
+        );
         assert!(r.get("fractl").is_err());
 
         let dir = tempfile::tempdir().unwrap();

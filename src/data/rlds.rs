@@ -63,11 +63,7 @@ impl Values {
     pub fn len(&self) -> usize {
         let per = |shape: &[usize], n: usize| {
             let e: usize = shape.iter().product();
-            if e == 0 {
-                0
-            } else {
-                n / e
-            }
+            n.checked_div(e).unwrap_or(0)
         };
         match self {
             Values::F32 { shape, data } => per(shape, data.len()),

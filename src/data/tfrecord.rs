@@ -298,10 +298,12 @@ mod tests {
     fn masked_crc_matches_tensorflow() {
         // CRC-32C check value from RFC 3720 for "123456789".
         assert_eq!(crc32c::crc32c(b"123456789"), 0xe306_9283);
-        let crc: u32 = 0xe306_9283;
+        // TF's Mask: ((crc >> 15) | (crc << 17)) + kMaskDelta, written out on purpose.
+        let crc: u64 = 0xe306_9283;
+        let rotated = ((crc >> 15) | (crc << 17)) & 0xffff_ffff;
         assert_eq!(
-            masked_crc32c(b"123456789"),
-            ((crc >> 15) | (crc << 17)).wrapping_add(MASK_DELTA)
+            u64::from(masked_crc32c(b"123456789")),
+            (rotated + u64::from(MASK_DELTA)) & 0xffff_ffff
         );
     }
 

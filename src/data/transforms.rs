@@ -175,7 +175,7 @@ fn floats(ep: &Episode, key: &str) -> Result<(usize, Vec<f32>)> {
 /// Applies `spec` to a raw episode.
 pub fn standardize(ep: &Episode, spec: &TransformSpec) -> Result<StdEpisode> {
     let t = ep.num_steps;
-    let mut cols: Vec<Vec<f32>> = vec![Vec::with_capacity(t); ACTION_DIM];
+    let mut cols: Vec<Vec<f32>> = (0..ACTION_DIM).map(|_| Vec::with_capacity(t)).collect();
     let mut d = 0;
     for key in &spec.action_keys {
         let (w, v) = floats(ep, key)?;
@@ -216,7 +216,9 @@ pub fn standardize(ep: &Episode, spec: &TransformSpec) -> Result<StdEpisode> {
     if let Some(sk) = &spec.relabel_from_state {
         let (w, state) = floats(ep, sk)?;
         if w < 6 {
-            return Err(Error::msg(format!("state key `{sk}` has {w} dims, need >= 6")));
+            return Err(Error::msg(format!(
+                "state key `{sk}` has {w} dims, need >= 6"
+            )));
         }
         let n = steps.len();
         for (i, pair) in steps.windows(2).enumerate() {
@@ -246,7 +248,10 @@ pub fn instruction(ep: &Episode, key: &str, s: usize) -> Result<String> {
     match ep.steps.get(key).or_else(|| ep.meta.get(key)) {
         Some(Values::Text(t)) => Ok(t.get(s).or(t.first()).cloned().unwrap_or_default()),
         Some(_) => Err(Error::msg(format!("instruction key `{key}` is not text"))),
-        None => Err(ep.step(key).err().unwrap_or_else(|| Error::msg(key.to_string()))),
+        None => Err(ep
+            .step(key)
+            .err()
+            .unwrap_or_else(|| Error::msg(key.to_string()))),
     }
 }
 

@@ -46,8 +46,12 @@ pub const VAE_TIME_STRIDE: usize = 4;
 
 impl WindowSpec {
     pub fn validate(&self) -> Result<()> {
-        if self.num_frames == 0 || (self.num_frames - 1) % VAE_TIME_STRIDE != 0 {
-            return Err(Error::field("num_frames", self.num_frames, "4k+1 (1, 5, 9, ..., 49)"));
+        if self.num_frames == 0 || !(self.num_frames - 1).is_multiple_of(VAE_TIME_STRIDE) {
+            return Err(Error::field(
+                "num_frames",
+                self.num_frames,
+                "4k+1 (1, 5, 9, ..., 49)",
+            ));
         }
         if self.frame_stride == 0 {
             return Err(Error::field("frame_stride", 0, ">= 1"));
@@ -85,7 +89,11 @@ pub struct Window {
 
 impl Window {
     /// Frames as a `[F, 3, H, W]` tensor.
-    pub fn frames_tensor(&self, spec: &WindowSpec, dev: &candle_core::Device) -> Result<candle_core::Tensor> {
+    pub fn frames_tensor(
+        &self,
+        spec: &WindowSpec,
+        dev: &candle_core::Device,
+    ) -> Result<candle_core::Tensor> {
         Ok(candle_core::Tensor::from_slice(
             &self.frames,
             (spec.num_frames, 3, spec.height, spec.width),
@@ -95,7 +103,11 @@ impl Window {
     /// Actions as a `[K, 7]` tensor.
     pub fn actions_tensor(&self, dev: &candle_core::Device) -> Result<candle_core::Tensor> {
         let flat: Vec<f32> = self.actions.iter().flatten().copied().collect();
-        Ok(candle_core::Tensor::from_vec(flat, (self.actions.len(), ACTION_DIM), dev)?)
+        Ok(candle_core::Tensor::from_vec(
+            flat,
+            (self.actions.len(), ACTION_DIM),
+            dev,
+        )?)
     }
 }
 
@@ -160,27 +172,33 @@ pub fn make_windows(
         return Ok(Vec::new());
     }
     let Values::Images(images) = raw.step(image_key)? else {
-        return Err(Error::msg(format!("{dataset}: step key `{image_key}` is not an image")));
+        return Err(Error::msg(format!(
+            "{dataset}: step key `{image_key}` is not an image"
+        )));
     };
     let frame_len = 3 * spec.height * spec.width;
     let mut cache: HashMap<usize, Vec<f32>> = HashMap::new();
     let mut out = Vec::with_capacity(starts.len());
     for &t in starts {
         if t >= n {
-            return Err(Error::msg(format!("{dataset} episode {episode}: start {t} >= {n} steps")));
+            return Err(Error::msg(format!(
+                "{dataset} episode {episode}: start {t} >= {n} steps"
+            )));
         }
         let (idx, frame_mask) = frame_indices(n, t, spec);
         let mut frames = Vec::with_capacity(spec.num_frames * frame_len);
         for &j in &idx {
             let raw_step = std.source_steps[j];
-            if !cache.contains_key(&raw_step) {
+            if let std::collections::hash_map::Entry::Vacant(slot) = cache.entry(raw_step) {
                 let bytes = images.get(raw_step).ok_or_else(|| {
-                    Error::msg(format!("{dataset} episode {episode}: no frame for step {raw_step}"))
+                    Error::msg(format!(
+                        "{dataset} episode {episode}: no frame for step {raw_step}"
+                    ))
                 })?;
                 let img = decode_rgb(bytes).map_err(|e| {
                     Error::msg(format!("{dataset} episode {episode} step {raw_step}: {e}"))
                 })?;
-                cache.insert(raw_step, resize_cover_crop(&img, spec.height, spec.width));
+                slot.insert(resize_cover_crop(&img, spec.height, spec.width));
             }
             frames.extend_from_slice(&cache[&raw_step]);
         }
@@ -205,25 +223,45 @@ mod tests {
 
     #[test]
     fn indices_pad_at_episode_end() {
-        let spec = WindowSpec { num_frames: 5, frame_stride: 2, ..Default::default() };
+        let spec = WindowSpec {
+            num_frames: 5,
+            frame_stride: 2,
+            ..Default::default()
+        };
         let (i, m) = frame_indices(6, 1, &spec);
         assert_eq!(i, vec![1, 3, 5, 5, 5]);
         assert_eq!(m, vec![true, true, true, false, false]);
-        assert!(WindowSpec { num_frames: 48, ..Default::default() }.validate().is_err());
+        assert!(WindowSpec {
+            num_frames: 48,
+            ..Default::default()
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]
     fn actions_hold_gripper_and_zero_motion() {
         let std = StdEpisode {
-            actions: vec![[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0], [1., 2., 3., 4., 5., 6., 0.0]],
+            actions: vec![
+                [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0],
+                [1., 2., 3., 4., 5., 6., 0.0],
+            ],
             source_steps: vec![0, 1],
         };
-        let spec = WindowSpec { action_chunk: 4, action_order: ActionOrder::RotationFirst, ..Default::default() };
+        let spec = WindowSpec {
+            action_chunk: 4,
+            action_order: ActionOrder::RotationFirst,
+            ..Default::default()
+        };
         let (a, m) = action_chunk(&std, 1, &spec, None);
         assert_eq!(m, vec![true, false, false, false]);
         assert_eq!(a[0], [4., 5., 6., 1., 2., 3., 0.0]);
         assert_eq!(a[1], [0.0; 7]);
         let (a, _) = action_chunk(&std, 0, &spec, None);
-        assert_eq!(a[2], [0., 0., 0., 0., 0., 0., 0.0], "gripper held at the last real value");
+        assert_eq!(
+            a[2],
+            [0., 0., 0., 0., 0., 0., 0.0],
+            "gripper held at the last real value"
+        );
     }
 }

@@ -657,22 +657,39 @@ mod tests {
 
     #[test]
     fn causal_conv_cache_equals_one_pass() -> candle_core::Result<()> {
-        // Running 5 frames at once must equal running [0:3] then [3:5] with the cache.
+        // One pass over 5 frames == chunks [0:1], [1:3], [3:5] with the cache, on both the CPU
+        // fast path (f32) and the generic candle path (f64).
         let dev = Device::Cpu;
-        let vm = candle_nn::VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let mut alloc = SlotAlloc::default();
-        let conv = CausalConv3d::new(2, 3, 3, vb.pp("c"), &mut alloc)?;
-        assert_eq!(alloc.names, vec!["c".to_string()]);
-        let x = Tensor::randn(0f32, 1., (1, 5, 2, 4, 4), &dev)?;
-        let mut c0 = ConvCache::new(1);
-        let full = conv.forward(&x, &mut c0)?;
-        let mut c1 = ConvCache::new(1);
-        let a = conv.forward(&x.narrow(1, 0, 3)?, &mut c1)?;
-        let b = conv.forward(&x.narrow(1, 3, 2)?, &mut c1)?;
-        let chunked = Tensor::cat(&[&a, &b], 1)?;
-        let d = (full - chunked)?.abs()?.max_all()?.to_scalar::<f32>()?;
-        assert!(d < 1e-5, "{d}");
+        for dtype in [DType::F32, DType::F64] {
+            let ts = std::collections::HashMap::from([
+                (
+                    "c.conv.weight".to_string(),
+                    Tensor::randn(0f32, 1., (3, 2, 3, 3, 3), &dev)?,
+                ),
+                ("c.conv.bias".to_string(), Tensor::randn(0f32, 1., 3, &dev)?),
+            ]);
+            let vb = VarBuilder::from_tensors(ts, dtype, &dev);
+            let mut alloc = SlotAlloc::default();
+            let conv = CausalConv3d::new(2, 3, 3, vb.pp("c"), &mut alloc)?;
+            assert_eq!(alloc.names, vec!["c".to_string()]);
+            assert_eq!(conv.fast.is_some(), dtype == DType::F32);
+            let x = Tensor::randn(0f32, 1., (2, 5, 2, 4, 4), &dev)?.to_dtype(dtype)?;
+            let full = conv.forward(&x, &mut ConvCache::new(1))?;
+            let mut cache = ConvCache::new(1);
+            let parts = [(0, 1), (1, 2), (3, 2)]
+                .iter()
+                .map(|&(a, n)| conv.forward(&x.narrow(1, a, n)?, &mut cache))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let chunked = Tensor::cat(&parts, 1)?;
+            let d = (full - chunked)?
+                .abs()?
+                .flatten_all()?
+                .max(0)?
+                .to_dtype(DType::F32)?
+                .to_scalar::<f32>()?;
+            assert!(d < 1e-4, "{dtype:?}: {d}");
+            assert_eq!(cache.get(0).unwrap().dims(), &[2, 2, 2, 4, 4]);
+        }
         Ok(())
     }
 
