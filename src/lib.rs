@@ -12,6 +12,7 @@ pub mod diffusion;
 pub mod error;
 pub mod models;
 pub mod pipeline;
+pub mod serve;
 pub mod util;
 pub mod video;
 

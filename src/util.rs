@@ -23,8 +23,11 @@ pub fn did_you_mean<'a, I: IntoIterator<Item = &'a str>>(
     let limit = (word.chars().count() / 3).max(2);
     let candidates: Vec<&'a str> = candidates.into_iter().collect();
     // A unique candidate that starts with the word (`fractal` -> `fractal20220817_data`).
-    let prefixed: Vec<&'a str> =
-        candidates.iter().copied().filter(|c| word.len() >= 3 && c.starts_with(word)).collect();
+    let prefixed: Vec<&'a str> = candidates
+        .iter()
+        .copied()
+        .filter(|c| word.len() >= 3 && c.starts_with(word))
+        .collect();
     if prefixed.len() == 1 {
         return Some(prefixed[0]);
     }
@@ -70,8 +73,14 @@ mod tests {
         assert_eq!(edit_distance("kitten", "sitting"), 3);
         let keys = ["num_layers", "num_attention_heads", "patch_size"];
         assert_eq!(did_you_mean("num_layerz", keys), Some("num_layers"));
-        assert_eq!(did_you_mean("fractal", ["fractal20220817_data", "bridge"]), Some("fractal20220817_data"));
-        assert_eq!(did_you_mean("xyz", ["fractal20220817_data", "bridge"]), None);
+        assert_eq!(
+            did_you_mean("fractal", ["fractal20220817_data", "bridge"]),
+            Some("fractal20220817_data")
+        );
+        assert_eq!(
+            did_you_mean("xyz", ["fractal20220817_data", "bridge"]),
+            None
+        );
         assert_eq!(did_you_mean("zzzzzz", keys), None);
     }
 }

@@ -8,7 +8,9 @@ use common::{stderr, stdout, videovla};
 use std::path::{Path, PathBuf};
 
 fn asset(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join(rel)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("assets")
+        .join(rel)
 }
 
 fn predict_json(extra: &[&str]) -> serde_json::Value {
@@ -42,7 +44,9 @@ fn predict_is_seeded_and_shaped() {
     let a = predict_json(&["--seed", "1"]);
     let acts = actions(&a);
     assert_eq!(acts.len(), 6);
-    assert!(acts.iter().all(|r| r.len() == 7 && r.iter().all(|x| x.is_finite())));
+    assert!(acts
+        .iter()
+        .all(|r| r.len() == 7 && r.iter().all(|x| x.is_finite())));
     assert_eq!(a["execute_first"], 3);
     assert_eq!(a["unnorm_key"], "fractal20220817_data");
     for k in ["text", "vae_encode", "denoise", "vae_decode", "total"] {
@@ -86,7 +90,9 @@ fn imagine_writes_a_playable_mp4_frames_and_sheet() {
         "5",
     ]);
     assert!(out.status.success(), "imagine failed: {}", stderr(&out));
-    let frames = std::fs::read_dir(dir.path().join("frames")).unwrap().count();
+    let frames = std::fs::read_dir(dir.path().join("frames"))
+        .unwrap()
+        .count();
     assert_eq!(frames, 9, "3 latent frames decode to 9 video frames");
     let sheet = image::open(dir.path().join("contact_sheet.png")).unwrap();
     assert!(sheet.width() > 64 * 3);
@@ -94,10 +100,19 @@ fn imagine_writes_a_playable_mp4_frames_and_sheet() {
     assert_eq!((info.width, info.height, info.frames), (64, 64, 9));
     assert!((info.fps - 5.0).abs() < 0.01);
     let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("actions.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("actions.json")).unwrap())
+            .unwrap();
     assert_eq!(j["frames"], 9);
     if let Ok(p) = std::process::Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-show_entries", "stream=nb_read_frames", "-of", "csv=p=0"])
+        .args([
+            "-v",
+            "error",
+            "-count_frames",
+            "-show_entries",
+            "stream=nb_read_frames",
+            "-of",
+            "csv=p=0",
+        ])
         .arg(dir.path().join("imagined.mp4"))
         .output()
     {
@@ -124,21 +139,102 @@ fn bad_input_is_a_clear_error() {
     let tiny = dir.path().join("tiny.png");
     image::RgbImage::new(8, 8).save(&tiny).unwrap();
     let missing = dir.path().join("missing.png");
-    fails_with(&["predict", "--checkpoint", c, "--image", missing.to_str().unwrap(), "--instruction", "x"], "missing.png");
-    fails_with(&["predict", "--checkpoint", c, "--image", corrupt.to_str().unwrap(), "--instruction", "x"], "corrupt.png");
-    fails_with(&["predict", "--checkpoint", c, "--image", tiny.to_str().unwrap(), "--instruction", "x"], "at least 16");
-    fails_with(&["predict", "--checkpoint", c, "--image", i, "--instruction", "  "], "empty");
-    fails_with(&["predict", "--checkpoint", c, "--image", i, "--instruction", "x", "--unnorm-key", "fractal"], "did you mean `fractal20220817_data`");
+    fails_with(
+        &[
+            "predict",
+            "--checkpoint",
+            c,
+            "--image",
+            missing.to_str().unwrap(),
+            "--instruction",
+            "x",
+        ],
+        "missing.png",
+    );
+    fails_with(
+        &[
+            "predict",
+            "--checkpoint",
+            c,
+            "--image",
+            corrupt.to_str().unwrap(),
+            "--instruction",
+            "x",
+        ],
+        "corrupt.png",
+    );
+    fails_with(
+        &[
+            "predict",
+            "--checkpoint",
+            c,
+            "--image",
+            tiny.to_str().unwrap(),
+            "--instruction",
+            "x",
+        ],
+        "at least 16",
+    );
+    fails_with(
+        &[
+            "predict",
+            "--checkpoint",
+            c,
+            "--image",
+            i,
+            "--instruction",
+            "  ",
+        ],
+        "empty",
+    );
+    fails_with(
+        &[
+            "predict",
+            "--checkpoint",
+            c,
+            "--image",
+            i,
+            "--instruction",
+            "x",
+            "--unnorm-key",
+            "fractal",
+        ],
+        "did you mean `fractal20220817_data`",
+    );
     let vae = asset("tiny-videovla/vae");
-    fails_with(&["predict", "--checkpoint", vae.to_str().unwrap(), "--image", i, "--instruction", "x"], "not a videovla checkpoint");
+    fails_with(
+        &[
+            "predict",
+            "--checkpoint",
+            vae.to_str().unwrap(),
+            "--image",
+            i,
+            "--instruction",
+            "x",
+        ],
+        "not a videovla checkpoint",
+    );
 
     // Without norm stats: raw actions and a warning.
     let copy = dir.path().join("bundle");
     copy_dir(&ckpt, &copy);
     std::fs::remove_file(copy.join("norm_stats.json")).unwrap();
-    let out = videovla(&["predict", "--checkpoint", copy.to_str().unwrap(), "--image", i, "--instruction", "x", "--json"]);
+    let out = videovla(&[
+        "predict",
+        "--checkpoint",
+        copy.to_str().unwrap(),
+        "--image",
+        i,
+        "--instruction",
+        "x",
+        "--json",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
-    assert!(stderr(&out).contains("no norm_stats.json"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("no norm_stats.json"),
+        "{}",
+        stderr(&out)
+    );
     let v: serde_json::Value = serde_json::from_str(stdout(&out).trim()).unwrap();
     assert_eq!(v["actions"], v["raw_actions"]);
 }

@@ -128,3 +128,48 @@ fn lerobot_goes_through_the_registry() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// The v2.x layout (one parquet per episode, jsonl metadata), laid out from the v3.0 fixture's
+/// own data file: the reader filters rows by `episode_index`, so each episode reads the same.
+#[test]
+fn reads_the_v2_layout() {
+    let m = common::manifest("lerobot");
+    let root = common::fixture("lerobot").join(m["root"].as_str().unwrap());
+    let v3 = LeRobotDataset::open(&root).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let v2 = dir.path();
+    std::fs::create_dir_all(v2.join("meta")).unwrap();
+    std::fs::create_dir_all(v2.join("data/chunk-000")).unwrap();
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("meta/info.json")).unwrap())
+            .unwrap();
+    info["codebase_version"] = "v2.1".into();
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet".into();
+    std::fs::write(v2.join("meta/info.json"), info.to_string()).unwrap();
+    let data = root.join("data/chunk-000/file-000.parquet");
+    let (mut eps, mut tasks) = (String::new(), String::new());
+    for e in 0..v3.num_episodes() {
+        let n = v3.episode(e, "task").unwrap().num_steps;
+        eps += &format!("{{\"episode_index\": {e}, \"tasks\": [], \"length\": {n}}}\n");
+        std::fs::copy(
+            &data,
+            v2.join(format!("data/chunk-000/episode_{e:06}.parquet")),
+        )
+        .unwrap();
+    }
+    for (i, t) in &v3.tasks {
+        tasks += &serde_json::json!({"task_index": i, "task": t}).to_string();
+        tasks.push('\n');
+    }
+    std::fs::write(v2.join("meta/episodes.jsonl"), eps).unwrap();
+    std::fs::write(v2.join("meta/tasks.jsonl"), tasks).unwrap();
+    let old = LeRobotDataset::open(v2).unwrap();
+    assert_eq!(old.num_episodes(), v3.num_episodes());
+    for e in 0..v3.num_episodes() {
+        assert_eq!(
+            old.episode(e, "task").unwrap(),
+            v3.episode(e, "task").unwrap(),
+            "episode {e}"
+        );
+    }
+}

@@ -260,13 +260,30 @@ fn sat_pickles_bf16_with_and_without_module_wrapper_load() {
         .join(m["cases"]["s1"]["checkpoint"].as_str().unwrap())
         .join("1")
         .join("mp_rank_00_model_states.pt");
-    for p in [with, flat] {
+    for (p, case) in [(with, "s0"), (flat, "s1")] {
         let info = videovla::checkpoint::read_pickle_tensors(&p).unwrap();
         assert!(info.iter().all(|t| t.dtype == "BF16"), "{}", p.display());
+        let io = load_tensors(
+            &fixture("transformer_release").join(m["cases"][case]["io"].as_str().unwrap()),
+        );
         for dt in [DType::F32, DType::BF16] {
             let dit = load(&p, &release_opts(), dt, &dev).unwrap();
             assert_eq!(dit.dtype(), dt);
-            // (candle's CPU matmul has no bf16 kernel; bf16 compute is a CUDA path.)
+            let mut inp = DitInputs::new(
+                &io["noisy_latents"],
+                &io["encoder_hidden_states"],
+                &io["timestep"],
+            );
+            inp.image_latents = Some(&io["image_latents"]);
+            inp.actions = Some(&io["noisy_actions"]);
+            inp.robot_ids = Some(&io["robot_ids"]);
+            let out = dit.forward(&inp).unwrap();
+            let ev = rel_l2(&out.video, &io["video_pred"]);
+            let ea = rel_l2(out.action.as_ref().unwrap(), &io["action_pred"]);
+            println!("{case} {dt:?}: video rel-L2 {ev:.3e}, action {ea:.3e}");
+            // bf16 compute against the f32 reference: coarse agreement only.
+            let tol = if dt == DType::F32 { TOL } else { 0.05 };
+            assert!(ev <= tol && ea <= tol, "{case} {dt:?}: {ev:.3e} {ea:.3e}");
         }
     }
 }
@@ -423,7 +440,13 @@ fn bench_dit_forward() {
     };
     let dir = std::path::PathBuf::from(dir);
     let dev = Device::Cpu;
-    let dit = load(&dir.join("model"), &LoadOptions::default(), DType::F32, &dev).unwrap();
+    let dit = load(
+        &dir.join("model"),
+        &LoadOptions::default(),
+        DType::F32,
+        &dev,
+    )
+    .unwrap();
     let io = load_tensors(&dir.join("in.safetensors"));
     let inp = DitInputs::new(
         &io["hidden_states"],

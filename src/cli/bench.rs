@@ -38,6 +38,7 @@ pub struct VaeBenchArgs {
     /// Timed runs per case (after `--warmup` untimed ones).
     #[arg(long, default_value_t = 1)]
     pub repeats: usize,
+    /// Untimed runs before the timed ones (warm caches and allocator).
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
     /// Worker threads (sets RAYON_NUM_THREADS before any work starts).

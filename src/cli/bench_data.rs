@@ -23,6 +23,7 @@ pub struct DataBenchArgs {
     /// Registry name or alias.
     #[arg(long)]
     pub dataset: String,
+    /// Extra dataset configs (JSON, same shape as the built-in registry).
     #[arg(long)]
     pub registry: Option<PathBuf>,
     /// Optional norm_stats.json (normalisation is part of the measured work when given).
@@ -40,10 +41,13 @@ pub struct DataBenchArgs {
     /// Windows per episode visit.
     #[arg(long, default_value_t = 1)]
     pub windows_per_episode: usize,
+    /// Frames per window, observation included (4k+1; 49 = 13 latent frames).
     #[arg(long, default_value_t = 49)]
     pub num_frames: usize,
+    /// Steps between consecutive window frames.
     #[arg(long, default_value_t = 1)]
     pub frame_stride: usize,
+    /// Actions per window (K).
     #[arg(long, default_value_t = 6)]
     pub action_chunk: usize,
     /// Output frame height = width.
@@ -52,6 +56,7 @@ pub struct DataBenchArgs {
     /// Skip the data CRC check (length CRCs are always checked).
     #[arg(long)]
     pub no_verify_crc: bool,
+    /// Seed of the window shuffle.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }

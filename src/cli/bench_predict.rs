@@ -39,6 +39,7 @@ pub struct PredictBenchArgs {
     /// Timed control steps (after `--warmup` untimed ones).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
+    /// Untimed control steps before the timed ones.
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
     /// Worker threads (sets RAYON_NUM_THREADS before any work starts).
@@ -47,6 +48,7 @@ pub struct PredictBenchArgs {
     /// Also decode the predicted latents (what `imagine` adds).
     #[arg(long)]
     pub decode: bool,
+    /// Seed of the sampler noise and the observation posterior sample.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Print one JSON line instead of the human summary.
@@ -153,7 +155,8 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
     let same_sizes = have.model == want.model
         && (have.vae.latent_channels, have.vae.spatial_compression)
             == (want.vae.latent_channels, want.vae.spatial_compression)
-        && (have.text.max_length, have.text.embed_dim) == (want.text.max_length, want.text.embed_dim);
+        && (have.text.max_length, have.text.embed_dim)
+            == (want.text.max_length, want.text.embed_dim);
     anyhow::ensure!(
         same_sizes,
         "bench bundle {} was made for another config than {} (re-run make-bundle)",

@@ -60,30 +60,54 @@ pub fn run(_g: &GlobalOpts, a: ConvertArgs) -> Result<()> {
         cfg.vae.source = Some(s.clone());
     }
     if a.output.join(WEIGHTS_FILE).exists() && !a.force {
-        bail!("{} already holds a checkpoint; pass --force to overwrite", a.output.display());
+        bail!(
+            "{} already holds a checkpoint; pass --force to overwrite",
+            a.output.display()
+        );
     }
     let dev = candle_core::Device::Cpu;
     let opts = LoadOptions {
         config: Some(cfg.model.clone()),
-        allow_missing: if a.init_actions { vec!["action".into()] } else { vec![] },
+        allow_missing: if a.init_actions {
+            vec!["action".into()]
+        } else {
+            vec![]
+        },
         ..Default::default()
     };
-    let mut sd = read_state_dict(&a.checkpoint, &opts, &dev).with_context(|| format!("reading {}", a.checkpoint.display()))?;
+    let mut sd = read_state_dict(&a.checkpoint, &opts, &dev)
+        .with_context(|| format!("reading {}", a.checkpoint.display()))?;
     validate_and_fill(&mut sd, &opts.allow_missing, &dev)?;
-    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("creating {}", a.output.display()))?;
 
     let weights = a.output.join(WEIGHTS_FILE);
     let tmp = a.output.join(format!(".{WEIGHTS_FILE}.tmp"));
-    candle_core::safetensors::save(&sd.tensors, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    candle_core::safetensors::save(&sd.tensors, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &weights)?;
-    videovla::video::write_atomic(&a.output.join(CONFIG_FILE), format!("{}\n", cfg.to_json_pretty()).as_bytes())?;
+    videovla::video::write_atomic(
+        &a.output.join(CONFIG_FILE),
+        format!("{}\n", cfg.to_json_pretty()).as_bytes(),
+    )?;
     if let Some(ns) = &a.norm_stats {
-        std::fs::copy(ns, a.output.join(NORM_STATS_FILE)).with_context(|| format!("copying {}", ns.display()))?;
+        std::fs::copy(ns, a.output.join(NORM_STATS_FILE))
+            .with_context(|| format!("copying {}", ns.display()))?;
     }
     let params: usize = sd.tensors.values().map(|t| t.elem_count()).sum();
-    println!("wrote {} ({} tensors, {} parameters) and {}", weights.display(), sd.tensors.len(), params, CONFIG_FILE);
+    println!(
+        "wrote {} ({} tensors, {} parameters) and {}",
+        weights.display(),
+        sd.tensors.len(),
+        params,
+        CONFIG_FILE
+    );
     if !sd.skipped.is_empty() {
-        println!("skipped {} source tensors outside the DiT (e.g. `{}`)", sd.skipped.len(), sd.skipped[0]);
+        println!(
+            "skipped {} source tensors outside the DiT (e.g. `{}`)",
+            sd.skipped.len(),
+            sd.skipped[0]
+        );
     }
     Ok(())
 }

@@ -3,14 +3,19 @@
 //! (with `--compare`) the real execution side by side.
 
 use super::policy_opts::{CheckpointOpts, SampleOpts};
-use super::predict::{actions_out, load_requests, log_peak_rss, predict_options, read_requests, ACTION_NAMES};
+use super::predict::{
+    actions_out, load_requests, log_peak_rss, predict_options, read_requests, ACTION_NAMES,
+};
 use super::GlobalOpts;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use image::RgbImage;
 use std::path::{Path, PathBuf};
 use videovla::pipeline::predict;
-use videovla::video::{contact_sheet, frames_from_tensor, load_frames, save_png, side_by_side, write_mp4, write_pngs, ContactSheet};
+use videovla::video::{
+    contact_sheet, frames_from_tensor, load_frames, save_png, side_by_side, write_mp4, write_pngs,
+    ContactSheet,
+};
 
 #[derive(Args, Debug)]
 pub struct ImagineArgs {
@@ -50,7 +55,8 @@ fn resize_to(img: &RgbImage, w: u32, h: u32) -> RgbImage {
 }
 
 fn write_compare(out: &Path, imagined: &[RgbImage], real_src: &Path, fps: f64) -> Result<PathBuf> {
-    let real = load_frames(real_src).with_context(|| format!("reading --compare {}", real_src.display()))?;
+    let real = load_frames(real_src)
+        .with_context(|| format!("reading --compare {}", real_src.display()))?;
     if real.is_empty() {
         bail!("--compare {}: no frames", real_src.display());
     }
@@ -70,31 +76,59 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
     if a.every == 0 {
         bail!("--every must be at least 1");
     }
-    let pairs = read_requests(std::slice::from_ref(&a.image), std::slice::from_ref(&a.instruction), None)?;
+    let pairs = read_requests(
+        std::slice::from_ref(&a.image),
+        std::slice::from_ref(&a.instruction),
+        None,
+    )?;
     let bundle = a.checkpoint.open()?;
     let requests = load_requests(&pairs)?;
     let opts = predict_options(g, &a.sample, a.checkpoint.text_cache.clone(), true)?;
     let out = predict(&bundle, &requests, &opts)?;
     let (actions, unnorm) = actions_out(&bundle, &out.raw_actions, a.unnorm_key.as_deref())?;
-    let video = out.video.as_ref().context("the pipeline returned no decoded video")?;
+    let video = out
+        .video
+        .as_ref()
+        .context("the pipeline returned no decoded video")?;
     let frames = frames_from_tensor(&video.get(0)?)?;
 
-    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("creating {}", a.output.display()))?;
     let mp4 = a.output.join("imagined.mp4");
     write_mp4(&mp4, &frames, a.fps)?;
     let pngs = write_pngs(&frames, &a.output.join("frames"))?;
 
     let obs = &requests[0].image;
     let (fw, fh) = frames[0].dimensions();
-    let obs_img = RgbImage::from_raw(obs.width as u32, obs.height as u32, obs.data.clone()).context("observation buffer")?;
+    let obs_img = RgbImage::from_raw(obs.width as u32, obs.height as u32, obs.data.clone())
+        .context("observation buffer")?;
     let obs_img = resize_to(&obs_img, fw, fh);
     let mut caption = vec![format!("instruction: {}", a.instruction)];
-    caption.push(format!("actions ({}):", unnorm.as_deref().map_or("raw".to_string(), |k| format!("unnormalised, {k}"))));
-    caption.push(format!("     {}", ACTION_NAMES.iter().map(|n| format!("{n:>8}")).collect::<String>()));
+    caption.push(format!(
+        "actions ({}):",
+        unnorm
+            .as_deref()
+            .map_or("raw".to_string(), |k| format!("unnormalised, {k}"))
+    ));
+    caption.push(format!(
+        "     {}",
+        ACTION_NAMES
+            .iter()
+            .map(|n| format!("{n:>8}"))
+            .collect::<String>()
+    ));
     for (k, row) in actions[0].iter().enumerate() {
-        caption.push(format!("{k:>3}  {}", row.iter().map(|x| format!("{x:>8.3}")).collect::<String>()));
+        caption.push(format!(
+            "{k:>3}  {}",
+            row.iter().map(|x| format!("{x:>8.3}")).collect::<String>()
+        ));
     }
-    let sheet = contact_sheet(&ContactSheet { observation: &obs_img, frames: &frames, every: a.every, caption: &caption });
+    let sheet = contact_sheet(&ContactSheet {
+        observation: &obs_img,
+        frames: &frames,
+        every: a.every,
+        caption: &caption,
+    });
     let sheet_path = a.output.join("contact_sheet.png");
     save_png(&sheet, &sheet_path)?;
 
@@ -114,10 +148,23 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
         "seed": a.sample.seed,
     });
     let json_path = a.output.join("actions.json");
-    videovla::video::write_atomic(&json_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    videovla::video::write_atomic(
+        &json_path,
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
 
-    println!("imagined {} frames {}x{} -> {}", frames.len(), fw, fh, mp4.display());
-    println!("frames:        {} PNGs in {}", pngs.len(), a.output.join("frames").display());
+    println!(
+        "imagined {} frames {}x{} -> {}",
+        frames.len(),
+        fw,
+        fh,
+        mp4.display()
+    );
+    println!(
+        "frames:        {} PNGs in {}",
+        pngs.len(),
+        a.output.join("frames").display()
+    );
     println!("contact sheet: {}", sheet_path.display());
     if let Some(c) = compare {
         println!("comparison:    {}", c.display());

@@ -19,6 +19,7 @@ mod inspect;
 mod policy_opts;
 mod predict;
 mod schedule;
+mod serve;
 mod stats;
 mod tokenize;
 
@@ -127,6 +128,8 @@ pub enum Command {
     Imagine(imagine::ImagineArgs),
     /// Convert a released SAT checkpoint (or a diffusers backbone) into a videovla checkpoint.
     Convert(convert::ConvertArgs),
+    /// Serve the policy: openpi websocket protocol (msgpack-numpy), GET /healthz, POST /act.
+    Serve(serve::ServeArgs),
 }
 
 /// Logging to stderr: RUST_LOG wins, else -q/-v pick the level.
@@ -159,6 +162,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Tokenize(a) => tokenize::run(&cli.global, a),
         Command::EncodeText(a) => encode_text::run(&cli.global, a),
         Command::Schedule(a) => schedule::run(&cli.global, a),
+        Command::Serve(a) => serve::run(&cli.global, a),
     }
 }
 
@@ -184,7 +188,7 @@ mod tests {
             if sub.get_name() == "help" {
                 continue;
             }
-            check(sub, &format!("{path} {}", sub.get_name()).trim().to_string(), missing);
+            check(sub, format!("{path} {}", sub.get_name()).trim(), missing);
         }
     }
 
@@ -194,7 +198,11 @@ mod tests {
         cmd.clone().debug_assert();
         let mut missing = Vec::new();
         check(&cmd, "", &mut missing);
-        assert!(missing.is_empty(), "undocumented CLI items:\n{}", missing.join("\n"));
+        assert!(
+            missing.is_empty(),
+            "undocumented CLI items:\n{}",
+            missing.join("\n")
+        );
     }
 
     #[test]
@@ -203,7 +211,11 @@ mod tests {
         fn walk(c: &clap::Command) {
             for s in c.get_subcommands() {
                 if s.is_subcommand_required_set() || s.get_subcommands().next().is_some() {
-                    assert!(s.get_subcommands().any(|x| x.get_name() != "help"), "`{}` has no subcommands", s.get_name());
+                    assert!(
+                        s.get_subcommands().any(|x| x.get_name() != "help"),
+                        "`{}` has no subcommands",
+                        s.get_name()
+                    );
                 }
                 walk(s);
             }

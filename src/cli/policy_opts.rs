@@ -44,7 +44,8 @@ impl CheckpointOpts {
             tokenizer: self.tokenizer.clone(),
             vae: self.vae.clone(),
         };
-        Bundle::open(&self.checkpoint, &o).with_context(|| format!("opening checkpoint {}", self.checkpoint.display()))
+        Bundle::open(&self.checkpoint, &o)
+            .with_context(|| format!("opening checkpoint {}", self.checkpoint.display()))
     }
 }
 
@@ -80,11 +81,21 @@ pub struct SampleOpts {
 
 impl SampleOpts {
     pub fn overrides(&self) -> Result<SamplerOverrides> {
-        let sampler = self.sampler.as_deref().map(str::parse::<SamplerKind>).transpose()?;
+        let sampler = self
+            .sampler
+            .as_deref()
+            .map(str::parse::<SamplerKind>)
+            .transpose()?;
         let cfg = self.cfg.as_deref().map(str::parse::<CfgMode>).transpose()?;
         if self.steps == Some(0) {
             bail!("--steps must be at least 1");
         }
-        Ok(SamplerOverrides { sampler, steps: self.steps, cfg_scale: self.cfg_scale, cfg, eta: self.eta })
+        Ok(SamplerOverrides {
+            sampler,
+            steps: self.steps,
+            cfg_scale: self.cfg_scale,
+            cfg,
+            eta: self.eta,
+        })
     }
 }

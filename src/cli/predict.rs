@@ -5,7 +5,9 @@ use super::GlobalOpts;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
-use videovla::pipeline::{load_observation, predict, Bundle, PredictOptions, PredictOutput, Request};
+use videovla::pipeline::{
+    load_observation, predict, Bundle, PredictOptions, PredictOutput, Request,
+};
 
 /// Human-readable names of the 7 action dimensions (OXE convention as stored in the stats).
 pub const ACTION_NAMES: [&str; 7] = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"];
@@ -37,10 +39,15 @@ pub struct PredictArgs {
 }
 
 /// Reads the (image, instruction) pairs from flags or a JSONL file.
-pub fn read_requests(images: &[PathBuf], instructions: &[String], file: Option<&PathBuf>) -> Result<Vec<(PathBuf, String)>> {
+pub fn read_requests(
+    images: &[PathBuf],
+    instructions: &[String],
+    file: Option<&PathBuf>,
+) -> Result<Vec<(PathBuf, String)>> {
     let pairs: Vec<(PathBuf, String)> = match file {
         Some(f) => {
-            let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+            let text =
+                std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
             let base = f.parent().map(PathBuf::from).unwrap_or_default();
             text.lines()
                 .enumerate()
@@ -48,20 +55,33 @@ pub fn read_requests(images: &[PathBuf], instructions: &[String], file: Option<&
                 .map(|(i, l)| {
                     let v: serde_json::Value = serde_json::from_str(l)
                         .with_context(|| format!("{} line {}: not JSON", f.display(), i + 1))?;
-                    let img = v["image"].as_str().with_context(|| format!("{} line {}: missing \"image\"", f.display(), i + 1))?;
-                    let ins = v["instruction"]
-                        .as_str()
-                        .with_context(|| format!("{} line {}: missing \"instruction\"", f.display(), i + 1))?;
+                    let img = v["image"].as_str().with_context(|| {
+                        format!("{} line {}: missing \"image\"", f.display(), i + 1)
+                    })?;
+                    let ins = v["instruction"].as_str().with_context(|| {
+                        format!("{} line {}: missing \"instruction\"", f.display(), i + 1)
+                    })?;
                     let p = PathBuf::from(img);
-                    Ok((if p.is_absolute() { p } else { base.join(p) }, ins.to_string()))
+                    Ok((
+                        if p.is_absolute() { p } else { base.join(p) },
+                        ins.to_string(),
+                    ))
                 })
                 .collect::<Result<_>>()?
         }
         None => {
             if images.len() != instructions.len() {
-                bail!("got {} --image and {} --instruction: give one instruction per image", images.len(), instructions.len());
+                bail!(
+                    "got {} --image and {} --instruction: give one instruction per image",
+                    images.len(),
+                    instructions.len()
+                );
             }
-            images.iter().cloned().zip(instructions.iter().cloned()).collect()
+            images
+                .iter()
+                .cloned()
+                .zip(instructions.iter().cloned())
+                .collect()
         }
     };
     if pairs.is_empty() {
@@ -79,20 +99,35 @@ pub fn read_requests(images: &[PathBuf], instructions: &[String], file: Option<&
 pub fn load_requests(pairs: &[(PathBuf, String)]) -> Result<Vec<Request>> {
     pairs
         .iter()
-        .map(|(p, ins)| Ok(Request { image: load_observation(p)?, instruction: ins.clone() }))
+        .map(|(p, ins)| {
+            Ok(Request {
+                image: load_observation(p)?,
+                instruction: ins.clone(),
+            })
+        })
         .collect()
 }
 
-/// Unnormalised actions `[B][K][D]` and whether norm stats were applied.
-pub fn actions_out(bundle: &Bundle, raw: &candle_core::Tensor, key: Option<&str>) -> Result<(Vec<Vec<Vec<f32>>>, Option<String>)> {
-    let raw: Vec<Vec<Vec<f32>>> = raw.to_vec3()?;
+/// Action chunks of a batch, `[B][K][D]`.
+pub type Chunks = Vec<Vec<Vec<f32>>>;
+
+/// Unnormalised actions and the norm-stats key that was applied (None: raw actions).
+pub fn actions_out(
+    bundle: &Bundle,
+    raw: &candle_core::Tensor,
+    key: Option<&str>,
+) -> Result<(Chunks, Option<String>)> {
+    let raw: Chunks = raw.to_vec3()?;
     let Some(path) = &bundle.norm_stats else {
         tracing::warn!("checkpoint has no norm_stats.json: printing the raw (normalised) actions");
         return Ok((raw.clone(), None));
     };
     let stats = videovla::pipeline::norm::NormStatsFile::load(path)?;
     let (name, s) = stats.select(key)?;
-    let out = raw.iter().map(|chunk| chunk.iter().map(|a| s.unnormalize(a)).collect()).collect();
+    let out = raw
+        .iter()
+        .map(|chunk| videovla::pipeline::norm::unnormalize_chunk(s, chunk))
+        .collect::<videovla::Result<Chunks>>()?;
     Ok((out, Some(name.to_string())))
 }
 
@@ -129,18 +164,33 @@ pub fn print_result(
             continue;
         }
         println!("{}  \"{}\"", img.display(), ins);
-        let names: Vec<String> =
-            (0..actions[i][0].len()).map(|d| ACTION_NAMES.get(d).map_or(format!("a{d}"), |s| s.to_string())).collect();
-        println!("  step {}", names.iter().map(|n| format!("{n:>9}")).collect::<String>());
+        let names: Vec<String> = (0..actions[i][0].len())
+            .map(|d| {
+                ACTION_NAMES
+                    .get(d)
+                    .map_or(format!("a{d}"), |s| s.to_string())
+            })
+            .collect();
+        println!(
+            "  step {}",
+            names.iter().map(|n| format!("{n:>9}")).collect::<String>()
+        );
         for (k, row) in actions[i].iter().enumerate() {
             let mark = if k < a.execute_first { '*' } else { ' ' };
-            println!("  {k:>3}{mark} {}", row.iter().map(|x| format!("{x:>9.4}")).collect::<String>());
+            println!(
+                "  {k:>3}{mark} {}",
+                row.iter().map(|x| format!("{x:>9.4}")).collect::<String>()
+            );
         }
         let stats = match unnorm {
             Some(k) => format!("unnormalised with `{k}` stats"),
             None => "raw model output (no norm stats)".into(),
         };
-        println!("  (* = executed: first {} of {}; {stats})", a.execute_first.min(actions[i].len()), actions[i].len());
+        println!(
+            "  (* = executed: first {} of {}; {stats})",
+            a.execute_first.min(actions[i].len()),
+            actions[i].len()
+        );
     }
     if !a.json {
         let t = &out.timing;
@@ -152,7 +202,12 @@ pub fn print_result(
     Ok(())
 }
 
-pub fn predict_options(g: &GlobalOpts, s: &SampleOpts, text_cache: Option<PathBuf>, decode: bool) -> Result<PredictOptions> {
+pub fn predict_options(
+    g: &GlobalOpts,
+    s: &SampleOpts,
+    text_cache: Option<PathBuf>,
+    decode: bool,
+) -> Result<PredictOptions> {
     let rt = g.runtime()?;
     Ok(PredictOptions {
         sampler: s.overrides()?,

@@ -35,6 +35,8 @@ pub struct StatsArgs {
     /// Extra dataset configs (JSON, same shape as the built-in registry).
     #[arg(long)]
     pub registry: Option<PathBuf>,
+    /// Order of the 7 action dims: translation-first [xyz, rpy, gripper] (OpenVLA) or
+    /// rotation-first [rpy, xyz, gripper] (as the paper writes it).
     #[arg(long, value_enum, default_value = "translation-first")]
     pub action_order: OrderArg,
     /// Skip corrupt TFRecords (logged with shard and offset) instead of failing.

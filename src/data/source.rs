@@ -30,10 +30,17 @@ impl OpenedDataset {
         let (key, cfg) = registry.get(name)?;
         let transform = cfg.transform_spec()?;
         let (source, own_fps) = match cfg.format {
-            DataFormat::Rlds => (
-                Source::Rlds(RldsDataset::open(dir, Some(key), &cfg.split, opts)?),
-                None,
-            ),
+            DataFormat::Rlds => {
+                // A data dir may hold the dataset under its name or an alias (bridge_dataset).
+                let sub = std::iter::once(key)
+                    .chain(cfg.aliases.iter().map(String::as_str))
+                    .find(|n| dir.join(n).is_dir())
+                    .unwrap_or(key);
+                (
+                    Source::Rlds(RldsDataset::open(dir, Some(sub), &cfg.split, opts)?),
+                    None,
+                )
+            }
             DataFormat::Lerobot => {
                 let d = LeRobotDataset::open(dir)?;
                 let fps = Some(d.info.fps);

@@ -167,7 +167,9 @@ impl Bundle {
                 ));
             }
             let raw: serde_json::Value = crate::error::read_json(&cfg_path)?;
-            let class = raw.get("_class_name").or_else(|| raw.get("architectures").and_then(|a| a.get(0)));
+            let class = raw
+                .get("_class_name")
+                .or_else(|| raw.get("architectures").and_then(|a| a.get(0)));
             if let Some(class) = class {
                 return Err(Error::checkpoint(
                     path,

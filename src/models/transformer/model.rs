@@ -6,7 +6,7 @@ use super::rope::RopeTables;
 use super::sincos::sincos_pos_embed_3d;
 use crate::{Error, Result};
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, Linear, VarBuilder};
 
 /// eps of the per-head QK LayerNorms (diffusers `Attention(eps=1e-6)`, SAT `AdaLNMixin`).
 pub const QK_NORM_EPS: f64 = 1e-6;
@@ -391,7 +391,10 @@ pub struct DitOutput {
 #[derive(Debug, Clone)]
 pub struct Transformer {
     cfg: TransformerConfig,
-    proj: Conv2d,
+    /// `patch_embed.proj` Conv2d(k = s = p) as a matmul over flattened patches: weight
+    /// `[D, C*p*p]` (the conv weight reshaped), optional bias `[D]`.
+    proj_w: Tensor,
+    proj_b: Option<Tensor>,
     text_proj: Linear,
     /// Learned (`[1, L + N, D]`) or sin-cos (same shape, zero text rows) positional embedding.
     pos_embedding: Option<Tensor>,
@@ -414,14 +417,14 @@ impl Transformer {
         let d = cfg.inner_dim();
         let p = cfg.patch_size;
         let pe = vb.pp("patch_embed");
-        let conv_cfg = Conv2dConfig {
-            stride: p,
-            ..Default::default()
-        };
-        let proj = if cfg.patch_bias {
-            candle_nn::conv2d(cfg.in_channels, d, p, conv_cfg, pe.pp("proj"))?
+        let proj_w = pe
+            .pp("proj")
+            .get((d, cfg.in_channels, p, p), "weight")?
+            .reshape((d, cfg.in_channels * p * p))?;
+        let proj_b = if cfg.patch_bias {
+            Some(pe.pp("proj").get(d, "bias")?)
         } else {
-            candle_nn::conv2d_no_bias(cfg.in_channels, d, p, conv_cfg, pe.pp("proj"))?
+            None
         };
         let text_proj = candle_nn::linear(cfg.text_embed_dim, d, pe.pp("text_proj"))?;
         let n_pos = cfg.max_text_seq_length + cfg.num_video_tokens();
@@ -478,7 +481,8 @@ impl Transformer {
         };
         Ok(Self {
             cfg: cfg.clone(),
-            proj,
+            proj_w,
+            proj_b,
             text_proj,
             pos_embedding,
             time_linear_1,
@@ -615,12 +619,19 @@ impl Transformer {
 
         // 2. patch embedding: text first, then video (t, h, w) row-major.
         let txt = self.text_proj.forward(&enc.to_dtype(dt)?)?;
-        let vid = self
-            .proj
-            .forward(&x.reshape((b * f, cfg.in_channels, hh, ww))?)?
-            .reshape((b, f, cfg.inner_dim(), gh * gw))?
-            .transpose(2, 3)?
-            .reshape((b, n, cfg.inner_dim()))?;
+        // Conv2d with kernel = stride = p is a matmul over non-overlapping patches; tokens come
+        // out in (f, y, x) order, features in the conv weight's (c, py, px) order.
+        let c = cfg.in_channels;
+        let patches = x
+            .reshape(vec![b * f, c, gh, p, gw, p])?
+            .permute(vec![0, 2, 4, 1, 3, 5])?
+            .contiguous()?
+            .reshape((b * n, c * p * p))?;
+        let mut vid = patches.matmul(&self.proj_w.t()?)?;
+        if let Some(bias) = &self.proj_b {
+            vid = vid.broadcast_add(bias)?;
+        }
+        let vid = vid.reshape((b, n, cfg.inner_dim()))?;
         let mut tv = Tensor::cat(&[&txt, &vid], 1)?;
         if let Some(pos) = &self.pos_embedding {
             if l != cfg.max_text_seq_length {

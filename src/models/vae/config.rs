@@ -214,7 +214,7 @@ impl VaeConfig {
         if self.layers_per_block == 0 {
             return Err(Error::field("layers_per_block", 0, ">= 1"));
         }
-        if !(self.temporal_compression_ratio >= 1.0) {
+        if self.temporal_compression_ratio.is_nan() || self.temporal_compression_ratio < 1.0 {
             return Err(Error::field(
                 "temporal_compression_ratio",
                 self.temporal_compression_ratio,

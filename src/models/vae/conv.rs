@@ -284,7 +284,7 @@ pub(crate) fn par_tasks(n_tasks: usize, scratch_len: usize, f: impl Fn(usize, &m
     } else {
         std::thread::scope(|s| {
             for _ in 0..threads {
-                s.spawn(&work);
+                s.spawn(work);
             }
         });
     }

@@ -327,7 +327,7 @@ impl Tiling {
             ),
             ("tile_overlap_factor_width", self.tile_overlap_factor_width),
         ] {
-            if !(f > 0.0 && f < 1.0) {
+            if f.is_nan() || f <= 0.0 || f >= 1.0 {
                 return Err(Error::field(name, f, "in (0, 1)"));
             }
         }
