@@ -443,7 +443,8 @@ pub fn detect_format(config: Option<&serde_json::Value>, names: &[&str]) -> Form
     Format::Unknown
 }
 
-fn is_zip(path: &Path) -> Result<bool> {
+/// Whether a file starts with the zip magic (torch's `.pt` format); unreadable files error.
+pub fn is_zip(path: &Path) -> Result<bool> {
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut magic = [0u8; 4];
     match f.read_exact(&mut magic) {
@@ -488,7 +489,7 @@ pub fn read_pickle_tensors(path: &Path) -> Result<Vec<TensorMeta>> {
 }
 
 /// Finds the model-states file of a SAT checkpoint directory (`latest` names the iteration).
-fn sat_states_file(dir: &Path) -> Result<Option<PathBuf>> {
+pub fn sat_states_file(dir: &Path) -> Result<Option<PathBuf>> {
     let latest = dir.join("latest");
     if !latest.is_file() {
         return Ok(None);

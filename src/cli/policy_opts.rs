@@ -49,10 +49,11 @@ impl CheckpointOpts {
     }
 }
 
-/// Sampling options (defaults come from the checkpoint's `diffusion` config section).
+/// Sampler choice and guidance (defaults come from the config's `diffusion` section); shared by
+/// `predict`/`imagine`/`serve` (through [`SampleOpts`]) and `schedule`.
 #[derive(Args, Debug, Clone)]
-pub struct SampleOpts {
-    /// Sampler: ddim or dpmpp2m-sde (the released one).
+pub struct SamplerOpts {
+    /// Sampler: ddim (diffusers CogVideoXDDIMScheduler) or dpmpp2m-sde (the released one).
     #[arg(long)]
     pub sampler: Option<String>,
     /// Denoising steps.
@@ -64,22 +65,12 @@ pub struct SampleOpts {
     /// Guidance schedule: dynamic (released), constant, or none (one model call per step).
     #[arg(long)]
     pub cfg: Option<String>,
-    /// DDIM eta (0 = deterministic).
+    /// DDIM eta (0 = deterministic, as diffusers).
     #[arg(long)]
     pub eta: Option<f64>,
-    /// Seed for every random draw (observation posterior sample and sampler noise).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Robot id for the robot embedding (the released script passes 7).
-    #[arg(long, default_value_t = videovla::pipeline::RELEASED_ROBOT_ID)]
-    pub robot_id: u32,
-    /// Latent frames to imagine, including the observation frame (13 = 49 video frames, the
-    /// release; 4 or 7 for the paper's shorter-horizon ablations).
-    #[arg(long)]
-    pub future_latents: Option<usize>,
 }
 
-impl SampleOpts {
+impl SamplerOpts {
     pub fn overrides(&self) -> Result<SamplerOverrides> {
         let sampler = self
             .sampler
@@ -97,5 +88,28 @@ impl SampleOpts {
             cfg,
             eta: self.eta,
         })
+    }
+}
+
+/// Sampling options: the sampler plus seed, robot id and horizon.
+#[derive(Args, Debug, Clone)]
+pub struct SampleOpts {
+    #[command(flatten)]
+    pub sampler: SamplerOpts,
+    /// Seed for every random draw (observation posterior sample and sampler noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Robot id for the robot embedding (the released script passes 7).
+    #[arg(long, default_value_t = videovla::pipeline::RELEASED_ROBOT_ID)]
+    pub robot_id: u32,
+    /// Latent frames to imagine, including the observation frame (13 = 49 video frames, the
+    /// release; 4 or 7 for the paper's shorter-horizon ablations).
+    #[arg(long)]
+    pub future_latents: Option<usize>,
+}
+
+impl SampleOpts {
+    pub fn overrides(&self) -> Result<SamplerOverrides> {
+        self.sampler.overrides()
     }
 }

@@ -153,10 +153,10 @@ pub fn print_result(
                 "seed": a.sample.seed,
                 "robot_id": a.sample.robot_id,
                 "config": {
-                    "sampler": a.sample.sampler.clone().unwrap_or_else(|| bundle.config.diffusion.sampler.clone()),
-                    "steps": a.sample.steps.unwrap_or(bundle.config.diffusion.num_inference_steps),
-                    "cfg": a.sample.cfg.clone().unwrap_or_else(|| bundle.config.diffusion.cfg.clone()),
-                    "cfg_scale": a.sample.cfg_scale.unwrap_or(bundle.config.diffusion.cfg_scale),
+                    "sampler": a.sample.sampler.sampler.clone().unwrap_or_else(|| bundle.config.diffusion.sampler.clone()),
+                    "steps": a.sample.sampler.steps.unwrap_or(bundle.config.diffusion.num_inference_steps),
+                    "cfg": a.sample.sampler.cfg.clone().unwrap_or_else(|| bundle.config.diffusion.cfg.clone()),
+                    "cfg_scale": a.sample.sampler.cfg_scale.unwrap_or(bundle.config.diffusion.cfg_scale),
                     "model_calls": out.model_calls,
                 },
             });

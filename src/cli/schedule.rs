@@ -4,28 +4,14 @@
 use super::{ConfigOpts, GlobalOpts};
 use anyhow::{Context, Result};
 use clap::Args;
-use videovla::diffusion::{build_sampler, CfgMode, SamplerKind, SamplerOverrides};
+use videovla::diffusion::build_sampler;
 
 #[derive(Args, Debug)]
 pub struct ScheduleArgs {
     #[command(flatten)]
     pub config: ConfigOpts,
-    /// ddim (diffusers CogVideoXDDIMScheduler) or dpmpp2m-sde (the released sampler); default:
-    /// the config's `diffusion.sampler`.
-    #[arg(long)]
-    pub sampler: Option<String>,
-    /// Number of sampling steps (default: `diffusion.num_inference_steps`).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// Guidance scale (default: `diffusion.cfg_scale`).
-    #[arg(long)]
-    pub cfg_scale: Option<f64>,
-    /// dynamic, constant or none (default: `diffusion.cfg`).
-    #[arg(long)]
-    pub cfg: Option<String>,
-    /// DDIM η (0 = diffusers, deterministic).
-    #[arg(long)]
-    pub eta: Option<f64>,
+    #[command(flatten)]
+    pub sampler: super::policy_opts::SamplerOpts,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -33,17 +19,7 @@ pub struct ScheduleArgs {
 
 pub fn run(_g: &GlobalOpts, a: ScheduleArgs) -> Result<()> {
     let cfg = a.config.load()?;
-    let o = SamplerOverrides {
-        sampler: a
-            .sampler
-            .as_deref()
-            .map(str::parse::<SamplerKind>)
-            .transpose()?,
-        steps: a.steps,
-        cfg_scale: a.cfg_scale,
-        cfg: a.cfg.as_deref().map(str::parse::<CfgMode>).transpose()?,
-        eta: a.eta,
-    };
+    let o = a.sampler.overrides()?;
     let sampler = build_sampler(&cfg.diffusion, &o).context("building the sampler")?;
     let plan = sampler.plan()?;
     let g = sampler.guidance();

@@ -25,46 +25,80 @@ use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::time::Instant;
 
-/// The DiT with its conditioning bound: what the samplers drive.
+/// Text, image latents and robot ids of one branch layout, already in the model dtype.
+struct Conditioning {
+    text: Tensor,
+    image: Tensor,
+    ids: Tensor,
+}
+
+/// The DiT with its conditioning bound: what the samplers drive. The conditional and the
+/// [uncond, cond] CFG batches are built once here, not per denoising step.
 pub struct DitDenoiser<'a> {
-    pub dit: &'a Transformer,
-    /// `[B, L, D]` conditional text embedding.
-    pub text: Tensor,
-    /// `[B, F, C, H, W]` image latents (frame 0 = scaled observation latent, rest zeros).
-    pub image_latents: Tensor,
-    /// `[B]` robot ids.
-    pub robot_ids: Tensor,
-    pub rope: Option<RopeTables>,
+    dit: &'a Transformer,
+    cond: Conditioning,
+    both: Conditioning,
+    rope: Option<RopeTables>,
     /// Model calls made so far (for timing reports).
     pub calls: usize,
     /// Ticked once per model call (one call per sampler step; CFG batches both branches).
     pub progress: Option<indicatif::ProgressBar>,
 }
 
-impl DitDenoiser<'_> {
+impl<'a> DitDenoiser<'a> {
+    /// `text` `[B, L, D]`, `image_latents` `[B, F, C, H, W]` (frame 0 = scaled observation latent,
+    /// rest zeros), `robot_ids` `[B]`.
+    pub fn new(
+        dit: &'a Transformer,
+        text: &Tensor,
+        image_latents: &Tensor,
+        robot_ids: &Tensor,
+        rope: Option<RopeTables>,
+        progress: Option<indicatif::ProgressBar>,
+    ) -> Result<Self> {
+        let dt = dit.dtype();
+        let text = text.to_dtype(dt)?;
+        let image = image_latents.to_dtype(dt)?;
+        // Released CFG batch: [uncond (zero text), cond], same image/actions/robot id.
+        let both = Conditioning {
+            text: Tensor::cat(&[&text.zeros_like()?, &text], 0)?,
+            image: Tensor::cat(&[&image, &image], 0)?,
+            ids: Tensor::cat(&[robot_ids, robot_ids], 0)?,
+        };
+        let cond = Conditioning {
+            text,
+            image,
+            ids: robot_ids.clone(),
+        };
+        Ok(Self {
+            dit,
+            cond,
+            both,
+            rope,
+            calls: 0,
+            progress,
+        })
+    }
+
     fn forward(
         &self,
         video: &Tensor,
         actions: &Tensor,
         t: usize,
-        text: &Tensor,
-        image: &Tensor,
-        ids: &Tensor,
+        c: &Conditioning,
     ) -> Result<Prediction> {
         let dt = self.dit.dtype();
         let b = video.dim(0)?;
         let timestep = Tensor::full(t as f32, b, video.device())?;
         let video_in = video.to_dtype(dt)?;
         let actions_in = actions.to_dtype(dt)?;
-        let image_in = image.to_dtype(dt)?;
-        let text_in = text.to_dtype(dt)?;
         let out = self.dit.forward(&DitInputs {
             hidden_states: &video_in,
-            image_latents: Some(&image_in),
-            encoder_hidden_states: &text_in,
+            image_latents: Some(&c.image),
+            encoder_hidden_states: &c.text,
             timestep: &timestep,
             actions: Some(&actions_in),
-            robot_ids: Some(ids),
+            robot_ids: Some(&c.ids),
             rope: self.rope.as_ref(),
         })?;
         let action = out
@@ -91,26 +125,10 @@ impl Denoiser for DitDenoiser<'_> {
         }
         let t = input.video_timestep;
         match input.branches {
-            Branches::Cond => self.forward(
-                input.video,
-                input.actions,
-                t,
-                &self.text,
-                &self.image_latents,
-                &self.robot_ids,
-            ),
+            Branches::Cond => self.forward(input.video, input.actions, t, &self.cond),
             Branches::UncondCond => {
-                // Released CFG batch: [uncond (zero text), cond], same image/actions/robot id.
                 let two = |x: &Tensor| Tensor::cat(&[x, x], 0);
-                let text = Tensor::cat(&[&self.text.zeros_like()?, &self.text], 0)?;
-                self.forward(
-                    &two(input.video)?,
-                    &two(input.actions)?,
-                    t,
-                    &text,
-                    &two(&self.image_latents)?,
-                    &two(&self.robot_ids)?,
-                )
+                self.forward(&two(input.video)?, &two(input.actions)?, t, &self.both)
             }
         }
     }
@@ -271,15 +289,7 @@ pub fn denoise(
         );
         p
     });
-    let mut den = DitDenoiser {
-        dit,
-        text,
-        image_latents,
-        robot_ids,
-        rope,
-        calls: 0,
-        progress,
-    };
+    let mut den = DitDenoiser::new(dit, &text, &image_latents, &robot_ids, rope, progress)?;
     let shape = SampleShape {
         video: vec![b, frames, c, lh, lw],
         actions: vec![b, cfg.model.num_action_tokens, cfg.model.action_dim],

@@ -133,15 +133,6 @@ pub struct StateDict {
     pub source_config: Option<TransformerConfig>,
 }
 
-fn is_zip(path: &Path) -> bool {
-    use std::io::Read;
-    let mut magic = [0u8; 4];
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut magic))
-        .is_ok()
-        && &magic == b"PK\x03\x04"
-}
-
 fn read_pickle(path: &Path) -> Result<Vec<(String, Tensor)>> {
     let wrap = |e: candle_core::Error| {
         Error::checkpoint(path, format!("not a readable torch zip pickle: {e}"))
@@ -207,38 +198,18 @@ fn read_safetensors(files: &[PathBuf], device: &Device) -> Result<Vec<(String, T
     Ok(out)
 }
 
-/// The SAT model-states file of a directory (`latest` + `N/mp_rank_00_model_states.pt`).
-fn sat_states(dir: &Path) -> Result<Option<PathBuf>> {
-    let latest = dir.join("latest");
-    if !latest.is_file() {
-        return Ok(None);
-    }
-    let it = crate::error::read_to_string(&latest)?.trim().to_string();
-    let p = dir.join(&it).join("mp_rank_00_model_states.pt");
-    if !p.is_file() {
-        return Err(Error::checkpoint(
-            dir,
-            format!(
-                "SAT checkpoint: `latest` says `{it}` but {} is missing",
-                p.display()
-            ),
-        ));
-    }
-    Ok(Some(p))
-}
-
 /// Reads any supported checkpoint into our names (no validation yet).
 pub fn read_state_dict(path: &Path, opts: &LoadOptions, device: &Device) -> Result<StateDict> {
     if !path.exists() {
         return Err(Error::checkpoint(path, "no such file or directory"));
     }
     let file = if path.is_dir() {
-        sat_states(path)?
+        crate::checkpoint::sat_states_file(path)?
     } else {
         Some(path.to_path_buf())
     };
     let (raw, json_cfg) = match &file {
-        Some(f) if is_zip(f) => (read_pickle(f)?, None),
+        Some(f) if crate::checkpoint::is_zip(f)? => (read_pickle(f)?, None),
         _ => {
             let files = crate::checkpoint::weight_files(path)?;
             let dir = if path.is_dir() {
