@@ -336,7 +336,7 @@ impl Config {
 }
 
 /// Sets `a.b.c=value` in a JSON document; every path component must already exist.
-fn set_path(doc: &mut serde_json::Value, assignment: &str) -> Result<()> {
+pub fn set_path(doc: &mut serde_json::Value, assignment: &str) -> Result<()> {
     let (path, raw) = assignment.split_once('=').ok_or_else(|| {
         Error::msg(format!(
             "--set `{assignment}`: expected KEY.PATH=VALUE, e.g. model.num_layers=4"

@@ -10,9 +10,11 @@ pub mod data;
 pub mod device;
 pub mod diffusion;
 pub mod error;
+pub mod eval;
 pub mod models;
 pub mod pipeline;
 pub mod serve;
+pub mod train;
 pub mod util;
 pub mod video;
 

@@ -173,3 +173,61 @@ fn reads_the_v2_layout() {
         );
     }
 }
+
+/// The H.264 video feature of `tests/fixtures/lerobot_video` (LeRobot's own writer, libx264 High
+/// profile, g=2, two episodes in one mp4): frames decoded in Rust (openh264, frame
+/// round((from_timestamp + timestamp)·fps)) against what the reader returned (PyAV/FFmpeg decode).
+#[test]
+fn decodes_h264_video_features_like_lerobot() {
+    let m = common::manifest("lerobot_video");
+    let refs = common::load_tensors(&common::fixture("lerobot_video/reference.safetensors"));
+    let root = common::fixture("lerobot_video").join(m["root"].as_str().unwrap());
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!(ds.video_keys(), vec!["observation.images.image"]);
+    let want = refs["lerobot_frames"].clone();
+    let (n, h, w, c) = want.dims4().unwrap();
+    let want = want.flatten_all().unwrap().to_vec1::<u8>().unwrap();
+    let frame_len = h * w * c;
+    let (mut row, mut max, mut sum, mut count) = (0usize, 0u8, 0u64, 0u64);
+    for e in 0..ds.num_episodes() {
+        let ep = ds.episode(e, "task").unwrap();
+        let Values::Images(imgs) = ep.step("observation.images.image").unwrap() else {
+            panic!("video feature not exposed as images")
+        };
+        for bytes in imgs {
+            let img = decode_rgb(bytes).unwrap();
+            assert_eq!((img.height, img.width), (h, w));
+            let r = &want[row * frame_len..(row + 1) * frame_len];
+            for (a, b) in img.data.iter().zip(r) {
+                let d = a.abs_diff(*b);
+                max = max.max(d);
+                sum += u64::from(d);
+                count += 1;
+            }
+            row += 1;
+        }
+    }
+    assert_eq!(row, n, "one frame per dataset row");
+    let mean = sum as f64 / count as f64;
+    println!("openh264 vs PyAV/FFmpeg rgb24: max |diff| {max}, mean |diff| {mean:.3} over {n} frames");
+    // Same decoded YUV (H.264 decoding is bit-exact); the YUV->RGB conversion rounds differently
+    // from FFmpeg's SIMD path (measured: max 2, mean ~0.6).
+    assert!(max <= 2 && mean < 0.8, "max {max} mean {mean}");
+
+    // Through the registry into training windows.
+    let od = OpenedDataset::open(&root, "lerobot", &Registry::builtin(), ReadOptions::default())
+        .unwrap();
+    let (raw, std) = od.episode(1).unwrap();
+    let spec = videovla::data::window::WindowSpec {
+        num_frames: 5,
+        height: 32,
+        width: 32,
+        ..Default::default()
+    };
+    let ws = videovla::data::window::make_windows(
+        "lerobot", 1, &raw, &std, "observation.images.image", "task", &spec, None, &[0, 3],
+    )
+    .unwrap();
+    assert_eq!(ws.len(), 2);
+    assert_eq!(ws[1].frame_mask, vec![true, true, false, false, false]);
+}

@@ -22,6 +22,8 @@ pub enum BenchCmd {
     Data(super::bench_data::DataBenchArgs),
     /// One control step (T5, VAE encode, DiT sampling, optional decode) on a random-weight bundle.
     Predict(super::bench_predict::PredictBenchArgs),
+    /// One DiT training step (noising, forward, loss, backward, AdamW): samples/s and peak RSS.
+    Train(super::bench_train::TrainBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -54,6 +56,7 @@ pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
         BenchCmd::Vae(x) => run_vae(g, x),
         BenchCmd::Data(x) => super::bench_data::run_data(g, x),
         BenchCmd::Predict(x) => super::bench_predict::run_predict(g, x),
+        BenchCmd::Train(x) => super::bench_train::run_train(g, x),
     }
 }
 

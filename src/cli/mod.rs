@@ -7,6 +7,7 @@ use videovla::device::{parse_dtype, DeviceSpec};
 mod bench;
 mod bench_data;
 mod bench_predict;
+mod bench_train;
 mod component;
 mod component_t5;
 mod component_transformer;
@@ -16,12 +17,16 @@ mod convert;
 mod encode_text;
 mod imagine;
 mod inspect;
+mod merge_lora;
+mod motion_similarity;
 mod policy_opts;
 mod predict;
+mod preprocess;
 mod schedule;
 mod serve;
 mod stats;
 mod tokenize;
+mod train;
 
 /// VideoVLA in Rust: a robot policy made from the CogVideoX-5B video diffusion transformer.
 ///
@@ -116,6 +121,8 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Action statistics of a robot dataset (mean/std/min/max/q01/q99 per dim) for normalisation.
     Stats(stats::StatsArgs),
+    /// Encode training windows once with the frozen VAE and T5 into latent shards (resumable).
+    Preprocess(preprocess::PreprocessArgs),
     /// T5 token ids of instructions, padded/truncated as the text encoder is fed.
     Tokenize(tokenize::TokenizeArgs),
     /// Instructions -> T5 embeddings [B, 226, 4096] (safetensors), with an optional cache.
@@ -130,6 +137,13 @@ pub enum Command {
     Convert(convert::ConvertArgs),
     /// Serve the policy: openpi websocket protocol (msgpack-numpy), GET /healthz, POST /act.
     Serve(serve::ServeArgs),
+    /// Train or fine-tune the DiT (recipes: demo, oxe-pretrain, finetune); resumable.
+    Train(train::TrainArgs),
+    /// Fold LoRA adapters into the base weights: W' = W + (alpha/r)·B·A; writes a plain checkpoint.
+    MergeLora(merge_lora::MergeLoraArgs),
+    /// Imagination-execution motion similarity of two videos (tracked foreground trajectories,
+    /// Hungarian matching, mean cosine similarity).
+    MotionSimilarity(motion_similarity::MotionSimilarityArgs),
 }
 
 /// Logging to stderr: RUST_LOG wins, else -q/-v pick the level.
@@ -159,10 +173,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Component(a) => component::run(&cli.global, a),
         Command::Bench(a) => bench::run(&cli.global, a),
         Command::Stats(a) => stats::run(&cli.global, a),
+        Command::Preprocess(a) => preprocess::run(&cli.global, a),
         Command::Tokenize(a) => tokenize::run(&cli.global, a),
         Command::EncodeText(a) => encode_text::run(&cli.global, a),
         Command::Schedule(a) => schedule::run(&cli.global, a),
         Command::Serve(a) => serve::run(&cli.global, a),
+        Command::Train(a) => train::run(&cli.global, a),
+        Command::MergeLora(a) => merge_lora::run(&cli.global, a),
+        Command::MotionSimilarity(a) => motion_similarity::run(&cli.global, a),
     }
 }
 

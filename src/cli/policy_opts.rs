@@ -5,13 +5,14 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 use videovla::diffusion::{CfgMode, SamplerKind, SamplerOverrides};
-use videovla::pipeline::{Bundle, BundleOverrides};
+use videovla::pipeline::{Bundle, BundleOverrides, HubOptions};
 
 /// Checkpoint and component locations.
 #[derive(Args, Debug, Clone)]
 pub struct CheckpointOpts {
-    /// A videovla checkpoint directory (config.json + model.safetensors + norm_stats.json), or a
-    /// released SAT checkpoint (`pretrain_ckpt_light.pt` or a SAT directory).
+    /// A videovla checkpoint directory (config.json + model.safetensors + norm_stats.json), a hub
+    /// id of one (`org/name[@revision]`), or a released SAT checkpoint
+    /// (`pretrain_ckpt_light.pt` or a SAT directory).
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Config preset or file to use instead of the checkpoint's (needed for SAT checkpoints
@@ -21,7 +22,8 @@ pub struct CheckpointOpts {
     /// Override a config field, e.g. `--set diffusion.num_inference_steps=10` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// T5 encoder: local `text_encoder/` directory or hub id (overrides the config).
+    /// T5 encoder: local `text_encoder/` directory or hub id `org/name[@rev][:subfolder]`
+    /// (overrides the config).
     #[arg(long)]
     pub text_encoder: Option<String>,
     /// Tokenizer: `spiece.model`, `tokenizer.json`, a directory holding either, or a hub id.
@@ -33,6 +35,10 @@ pub struct CheckpointOpts {
     /// Directory of cached instruction embeddings (created if missing).
     #[arg(long)]
     pub text_cache: Option<PathBuf>,
+    /// Resolve hub ids from the local Hugging Face cache only, never download (also
+    /// `HF_HUB_OFFLINE=1`).
+    #[arg(long)]
+    pub offline: bool,
 }
 
 impl CheckpointOpts {
@@ -44,7 +50,9 @@ impl CheckpointOpts {
             tokenizer: self.tokenizer.clone(),
             vae: self.vae.clone(),
         };
-        Bundle::open(&self.checkpoint, &o)
+        let mut hub = HubOptions::from_env();
+        hub.offline |= self.offline;
+        Bundle::open_with(&self.checkpoint, &o, &hub)
             .with_context(|| format!("opening checkpoint {}", self.checkpoint.display()))
     }
 }

@@ -15,14 +15,21 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
 use clap::Args;
-use std::sync::Arc;
-use videovla::serve::{protocol, LoadedPolicy, PolicyWorker};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use videovla::serve::closed_loop::COGACT_ENSEMBLE_ALPHA;
+use videovla::serve::robot::{Robot, RobotConfig, StickyStyle};
+use videovla::serve::{
+    protocol, ClosedLoopConfig, LoadedPolicy, LoopMode, PolicyWorker, Session, StepReply,
+};
 
 /// Close code openpi's server uses after the error text frame (websockets' INTERNAL_ERROR).
 const CLOSE_INTERNAL_ERROR: u16 = 1011;
 /// Close reason openpi's server sends with it.
 const CLOSE_REASON: &str = "Internal server error. Traceback included in previous frame.";
 const MIB: usize = 1 << 20;
+/// `POST /act` episode states kept at once (least recently used dropped first).
+const MAX_HTTP_SESSIONS: usize = 256;
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
@@ -45,12 +52,86 @@ pub struct ServeArgs {
     /// Requests waiting for the inference thread before new ones wait to be queued.
     #[arg(long, default_value_t = 64)]
     pub queue: usize,
+    #[command(flatten)]
+    pub closed_loop: ClosedLoopOpts,
+}
+
+/// Closed-loop behaviour: chunking, temporal ensembling, per-robot post-processing.
+#[derive(Args, Debug, Clone)]
+pub struct ClosedLoopOpts {
+    /// Post-process actions for this robot as SimplerEnv's wrappers do: google_robot (euler ->
+    /// axis-angle, relative sticky gripper), widowx (euler -> axis-angle, gripper +1/-1) or none.
+    #[arg(long, default_value = "none")]
+    pub robot: String,
+    /// Answer each request with one action from the first N of the current chunk and re-plan
+    /// only when they run out (default: every request gets a whole new chunk).
+    #[arg(long, conflicts_with = "ensemble")]
+    pub execute_first: Option<usize>,
+    /// Re-plan every request and answer with CogACT's adaptive ensemble of the overlapping
+    /// chunks' predictions for the current step.
+    #[arg(long)]
+    pub ensemble: bool,
+    /// Chunks the ensemble averages over (default: CogACT's 2 for google_robot, 7 for widowx,
+    /// capped at the chunk length; 2 for none).
+    #[arg(long)]
+    pub ensemble_horizon: Option<usize>,
+    /// Ensemble weights exp(alpha * cosine similarity to the newest prediction) (CogACT: 0.1).
+    #[arg(long, default_value_t = COGACT_ENSEMBLE_ALPHA)]
+    pub ensemble_alpha: f64,
+    /// Google-robot sticky gripper logic: simpler (SimplerEnv Octo/OpenVLA) or cogact.
+    #[arg(long, default_value = "simpler")]
+    pub sticky_gripper: String,
+    /// Steps a sticky gripper action is repeated (default: 15 simpler, 10 cogact).
+    #[arg(long)]
+    pub sticky_repeat: Option<usize>,
+    /// Multiplies the processed translation and rotation (SimplerEnv's action_scale).
+    #[arg(long, default_value_t = 1.0)]
+    pub action_scale: f64,
+}
+
+impl ClosedLoopOpts {
+    /// The closed-loop config for a model with `horizon` actions per chunk.
+    pub fn config(&self, horizon: usize) -> Result<ClosedLoopConfig> {
+        let robot: Robot = self.robot.parse()?;
+        let sticky: StickyStyle = self.sticky_gripper.parse()?;
+        let mode = if self.ensemble {
+            let h = match self.ensemble_horizon {
+                Some(h) => h,
+                None => robot.default_ensemble_horizon().unwrap_or(2).min(horizon),
+            };
+            LoopMode::Ensemble {
+                horizon: h,
+                alpha: self.ensemble_alpha,
+            }
+        } else {
+            if self.ensemble_horizon.is_some() {
+                anyhow::bail!("--ensemble-horizon needs --ensemble");
+            }
+            match self.execute_first {
+                Some(n) => LoopMode::Queue { execute_first: n },
+                None => LoopMode::Chunk,
+            }
+        };
+        if !self.action_scale.is_finite() {
+            anyhow::bail!("--action-scale must be finite, found {}", self.action_scale);
+        }
+        let cfg = ClosedLoopConfig {
+            mode,
+            robot: RobotConfig::new(robot, sticky, self.sticky_repeat, self.action_scale),
+        };
+        cfg.validate(horizon)?;
+        Ok(cfg)
+    }
 }
 
 struct AppState {
     worker: PolicyWorker,
     metadata: Bytes,
     max_bytes: usize,
+    closed_loop: ClosedLoopConfig,
+    /// `POST /act` sessions by name, with a use counter for eviction.
+    sessions: Mutex<HashMap<String, (u64, Session)>>,
+    tick: std::sync::atomic::AtomicU64,
 }
 
 pub fn run(g: &GlobalOpts, a: ServeArgs) -> Result<()> {
@@ -62,10 +143,18 @@ pub fn run(g: &GlobalOpts, a: ServeArgs) -> Result<()> {
         .context("loading the policy")?;
     tracing::info!("policy loaded in {:.1} s", t0.elapsed().as_secs_f64());
     let max_bytes = a.max_message_mib.max(1) * MIB;
+    let horizon = worker.metadata()["action_horizon"].as_u64().unwrap_or(0) as usize;
+    let closed_loop = a.closed_loop.config(horizon)?;
+    let mut meta = worker.metadata().clone();
+    meta["closed_loop"] = closed_loop.metadata();
+    tracing::info!("closed loop: {}", meta["closed_loop"]);
     let state = Arc::new(AppState {
-        metadata: Bytes::from(protocol::encode_metadata(worker.metadata())),
+        metadata: Bytes::from(protocol::encode_metadata(&meta)),
         worker,
         max_bytes,
+        closed_loop,
+        sessions: Mutex::new(HashMap::new()),
+        tick: Default::default(),
     });
     let app = Router::new()
         .route("/", get(ws_handler))
@@ -102,11 +191,37 @@ async fn ws_handler(ws: WebSocketUpgrade, State(st): State<Arc<AppState>>) -> Re
         .on_upgrade(move |socket| session(socket, st))
 }
 
+/// One closed-loop step: plan (or take from the queue), then post-process.
+async fn step(
+    st: &AppState,
+    sess: &mut Session,
+    req: videovla::serve::PolicyRequest,
+    keys: &protocol::LoopKeys,
+) -> Result<StepReply, String> {
+    let plan = sess
+        .begin(&keys.step_input(&req.instruction))
+        .map_err(|e| format!("bad observation: {e}"))?;
+    let fresh = match plan {
+        videovla::serve::closed_loop::Plan::Infer => Some(
+            st.worker
+                .infer(req)
+                .await
+                .map_err(|e| format!("inference failed: {e}"))?,
+        ),
+        videovla::serve::closed_loop::Plan::Queued => None,
+    };
+    sess.finish(fresh)
+        .map_err(|e| format!("closed loop failed: {e}"))
+}
+
 /// One client: metadata first, then observation -> actions until it closes or sends garbage.
+/// Each connection is one closed-loop session (a new connection is a new episode).
 async fn session(mut ws: WebSocket, st: Arc<AppState>) {
     if ws.send(Message::Binary(st.metadata.clone())).await.is_err() {
         return;
     }
+    let mut sess = Session::new(st.closed_loop.clone());
+    let robot = st.closed_loop.robot.robot.name();
     while let Some(msg) = ws.recv().await {
         let bytes =
             match msg {
@@ -121,21 +236,18 @@ async fn session(mut ws: WebSocket, st: Arc<AppState>) {
                 .await,
                 Err(e) => return fail(ws, format!("bad websocket message: {e}")).await,
             };
-        let req = match protocol::decode_observation(&bytes) {
+        let (req, keys) = match protocol::decode_step(&bytes) {
             Ok(r) => r,
             Err(e) => return fail(ws, format!("bad observation: {e}")).await,
         };
-        match st.worker.infer(req).await {
+        match step(&st, &mut sess, req, &keys).await {
             Ok(reply) => {
-                if ws
-                    .send(Message::Binary(Bytes::from(protocol::encode_reply(&reply))))
-                    .await
-                    .is_err()
-                {
+                let frame = protocol::encode_step_reply(&reply, robot);
+                if ws.send(Message::Binary(Bytes::from(frame))).await.is_err() {
                     return;
                 }
             }
-            Err(e) => return fail(ws, format!("inference failed: {e}")).await,
+            Err(e) => return fail(ws, e).await,
         }
     }
 }
@@ -161,8 +273,38 @@ fn json(status: StatusCode, v: serde_json::Value) -> Response {
         .into_response()
 }
 
+impl AppState {
+    /// Takes a named session out of the map (a fresh one if unknown); [`AppState::put_session`]
+    /// puts it back. Concurrent requests on one name each see their own copy.
+    fn take_session(&self, name: Option<&str>) -> Session {
+        let found = name.and_then(|n| {
+            self.sessions
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .remove(n)
+        });
+        found.map_or_else(|| Session::new(self.closed_loop.clone()), |(_, s)| s)
+    }
+
+    fn put_session(&self, name: String, s: Session) {
+        use std::sync::atomic::Ordering;
+        let t = self.tick.fetch_add(1, Ordering::Relaxed);
+        let mut map = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
+        if map.len() >= MAX_HTTP_SESSIONS && !map.contains_key(&name) {
+            if let Some(old) = map
+                .iter()
+                .min_by_key(|(_, (t, _))| *t)
+                .map(|(k, _)| k.clone())
+            {
+                map.remove(&old);
+            }
+        }
+        map.insert(name, (t, s));
+    }
+}
+
 async fn act_handler(State(st): State<Arc<AppState>>, body: Bytes) -> Response {
-    let req = match protocol::parse_act(&body) {
+    let (req, keys) = match protocol::parse_act_step(&body) {
         Ok(r) => r,
         Err(e) => {
             return json(
@@ -171,12 +313,21 @@ async fn act_handler(State(st): State<Arc<AppState>>, body: Bytes) -> Response {
             )
         }
     };
-    match st.worker.infer(req).await {
-        Ok(r) => json(StatusCode::OK, protocol::act_reply(&r)),
+    let robot = st.closed_loop.robot.robot.name();
+    let mut sess = st.take_session(keys.session.as_deref());
+    let r = step(&st, &mut sess, req, &keys).await;
+    if let Some(name) = keys.session.clone() {
+        st.put_session(name, sess);
+    }
+    match r {
+        Ok(r) => json(
+            StatusCode::OK,
+            protocol::act_step_reply(&r, robot, keys.session.as_deref()),
+        ),
         // Bad keys/ids are caught here too (unknown unnorm_key, robot_id out of range).
         Err(e) => json(
             StatusCode::UNPROCESSABLE_ENTITY,
-            serde_json::json!({ "error": e.to_string() }),
+            serde_json::json!({ "error": e }),
         ),
     }
 }

@@ -5,7 +5,12 @@
 //! one `data/chunk-{c:03}/episode_{e:06}.parquet` per episode. Numeric features become
 //! [`Values::F32`]/[`Values::I64`], image features (HF `Image` = struct{bytes,path}) become
 //! [`Values::Images`], and the task string of each frame is exposed as step key `task`.
-//! Video features (AV1/H.264 mp4) are not decoded here: reading one is a clear error.
+//! Video features (mp4, one file per episode in v2.x, many episodes concatenated in v3.0) are
+//! decoded by [`crate::video::decode`] (H.264; AV1 is refused with the re-encoding command): row r
+//! of an episode shows video frame `round((from_timestamp + timestamp[r]) · fps)`, as LeRobot's
+//! `_query_videos` shifts `timestamp` by the episode's `videos/{key}/from_timestamp`. Decoded
+//! frames are handed on as lossless PNG bytes in [`Values::Images`], so windows treat image and
+//! video features alike.
 
 use super::rlds::{Episode, Values};
 use crate::{Error, Result};
@@ -22,6 +27,9 @@ pub struct LeFeature {
     pub dtype: String,
     #[serde(default)]
     pub shape: Vec<usize>,
+    /// Video features: `{video.codec, video.fps, ...}`.
+    #[serde(default)]
+    pub info: Option<serde_json::Value>,
 }
 
 /// The fields of `meta/info.json` this reader uses.
@@ -35,6 +43,17 @@ pub struct LeInfo {
     pub data_path: String,
     #[serde(default)]
     pub chunks_size: Option<usize>,
+    /// Template of the video files (null without video features).
+    #[serde(default)]
+    pub video_path: Option<String>,
+}
+
+/// Where one video feature of an episode lives.
+#[derive(Debug, Clone)]
+struct VideoLoc {
+    file: PathBuf,
+    /// Start of the episode inside the file, seconds.
+    from_timestamp: f64,
 }
 
 /// Where an episode's rows live.
@@ -42,6 +61,7 @@ pub struct LeInfo {
 struct EpisodeLoc {
     file: PathBuf,
     length: usize,
+    videos: BTreeMap<String, VideoLoc>,
 }
 
 pub struct LeRobotDataset {
@@ -225,6 +245,30 @@ fn image_bytes(a: &ArrayRef, rows: &[usize], what: &str) -> Result<Vec<Vec<u8>>>
     Ok(rows.iter().map(|&r| get(r)).collect())
 }
 
+/// v3.0 default `video_path` (`DEFAULT_VIDEO_PATH` of lerobot `datasets/utils.py`).
+const DEFAULT_VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+/// v2.x default `video_path`.
+const LEGACY_VIDEO_PATH: &str = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4";
+
+/// Lossless, quickly written PNG of a decoded frame (decoded again by the window builder).
+fn png_fast(img: &image::RgbImage) -> Result<Vec<u8>> {
+    use image::ImageEncoder;
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut buf,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::NoFilter,
+    )
+    .write_image(
+        img.as_raw(),
+        img.width(),
+        img.height(),
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| Error::msg(format!("PNG encoding failed: {e}")))?;
+    Ok(buf)
+}
+
 /// Row `i` of a utf8 or large_utf8 column.
 fn string_at(a: &ArrayRef, i: usize) -> String {
     match a.data_type() {
@@ -287,6 +331,35 @@ impl LeRobotDataset {
                     let len = ints(column(&b, "length", &p)?, "length")?;
                     let ch = ints(column(&b, "data/chunk_index", &p)?, "data/chunk_index")?;
                     let fi = ints(column(&b, "data/file_index", &p)?, "data/file_index")?;
+                    // videos/{key}/{chunk_index,file_index,from_timestamp} per video feature.
+                    let mut vcols = Vec::new();
+                    for (key, f) in &info.features {
+                        if f.dtype != "video" {
+                            continue;
+                        }
+                        let col = |c: &str| column(&b, &format!("videos/{key}/{c}"), &p);
+                        let from = col("from_timestamp")?;
+                        let from = arrow_cast(from, &DataType::Float64, "from_timestamp")
+                            .or_else(|_| arrow_cast(from, &DataType::Float32, "from_timestamp"))?;
+                        let from: Vec<f64> = match from.data_type() {
+                            DataType::Float64 => from
+                                .as_primitive::<arrow_array::types::Float64Type>()
+                                .values()
+                                .to_vec(),
+                            _ => from
+                                .as_primitive::<arrow_array::types::Float32Type>()
+                                .values()
+                                .iter()
+                                .map(|&x| f64::from(x))
+                                .collect(),
+                        };
+                        vcols.push((
+                            key.clone(),
+                            ints(col("chunk_index")?, "chunk_index")?,
+                            ints(col("file_index")?, "file_index")?,
+                            from,
+                        ));
+                    }
                     for i in 0..ep.len() {
                         let file = root.join(fmt_template(
                             &info.data_path,
@@ -294,11 +367,29 @@ impl LeRobotDataset {
                             fi[i] as usize,
                             ep[i] as usize,
                         ));
+                        let mut videos = BTreeMap::new();
+                        for (key, vc, vf, from) in &vcols {
+                            let t = info.video_path.as_deref().unwrap_or(DEFAULT_VIDEO_PATH);
+                            let t = t.replace("{video_key}", key);
+                            videos.insert(
+                                key.clone(),
+                                VideoLoc {
+                                    file: root.join(fmt_template(
+                                        &t,
+                                        vc[i] as usize,
+                                        vf[i] as usize,
+                                        ep[i] as usize,
+                                    )),
+                                    from_timestamp: from[i],
+                                },
+                            );
+                        }
                         episodes.insert(
                             ep[i] as usize,
                             EpisodeLoc {
                                 file,
                                 length: len[i] as usize,
+                                videos,
                             },
                         );
                     }
@@ -328,11 +419,28 @@ impl LeRobotDataset {
             for e in lines("episodes.jsonl")? {
                 let ep = e["episode_index"].as_u64().unwrap_or(0) as usize;
                 let file = root.join(fmt_template(&info.data_path, ep / chunks, 0, ep));
+                // v2.x: one video per episode, starting at t = 0.
+                let mut videos = BTreeMap::new();
+                for (key, f) in &info.features {
+                    if f.dtype != "video" {
+                        continue;
+                    }
+                    let t = info.video_path.as_deref().unwrap_or(LEGACY_VIDEO_PATH);
+                    let t = t.replace("{video_key}", key);
+                    videos.insert(
+                        key.clone(),
+                        VideoLoc {
+                            file: root.join(fmt_template(&t, ep / chunks, 0, ep)),
+                            from_timestamp: 0.0,
+                        },
+                    );
+                }
                 episodes.insert(
                     ep,
                     EpisodeLoc {
                         file,
                         length: e["length"].as_u64().unwrap_or(0) as usize,
+                        videos,
                     },
                 );
             }
@@ -449,8 +557,8 @@ impl LeRobotDataset {
         }
         for (name, f) in &self.info.features {
             if f.dtype == "video" && !steps.contains_key(name) {
-                // Registered so a window asking for it gets a precise error, not "missing key".
-                tracing::debug!("{name}: video feature, frames not decoded");
+                let v = self.video_frames(name, f, loc, &steps)?;
+                steps.insert(name.clone(), v);
             }
         }
         let mut meta = BTreeMap::new();
@@ -468,7 +576,73 @@ impl LeRobotDataset {
         })
     }
 
-    /// Features stored as mp4 video (not decodable by this reader).
+    /// Decodes the frames of video feature `name` for the rows of one episode (`timestamp`
+    /// column + the episode's `from_timestamp`), as PNG bytes.
+    fn video_frames(
+        &self,
+        name: &str,
+        f: &LeFeature,
+        loc: &EpisodeLoc,
+        steps: &BTreeMap<String, Values>,
+    ) -> Result<Values> {
+        let v = loc.videos.get(name).ok_or_else(|| {
+            Error::msg(format!(
+                "{}: video feature `{name}`: no videos/{name}/* entry in meta/episodes",
+                self.root.display()
+            ))
+        })?;
+        let codec = f
+            .info
+            .as_ref()
+            .and_then(|i| i.get("video.codec"))
+            .and_then(|c| c.as_str())
+            .unwrap_or("");
+        if codec == "av1" || codec == "libsvtav1" {
+            return Err(Error::msg(format!(
+                "AV1 video feature `{name}` ({}): this build decodes H.264 only (no AV1 decoder is \
+                 linked); {}",
+                v.file.display(),
+                crate::video::decode::REENCODE_HINT
+            )));
+        }
+        let Some(Values::F32 { data: ts, .. }) = steps.get("timestamp") else {
+            return Err(Error::msg(format!(
+                "{}: video feature `{name}` needs the `timestamp` column",
+                loc.file.display()
+            )));
+        };
+        let fps = f
+            .info
+            .as_ref()
+            .and_then(|i| i.get("video.fps"))
+            .and_then(|x| x.as_f64())
+            .unwrap_or(self.info.fps);
+        let idx: Vec<usize> = ts
+            .iter()
+            .map(|&t| ((v.from_timestamp + f64::from(t)) * fps).round().max(0.0) as usize)
+            .collect();
+        if idx.is_empty() {
+            return Ok(Values::Images(Vec::new()));
+        }
+        let (lo, hi) = (
+            *idx.iter().min().expect("non-empty"),
+            *idx.iter().max().expect("non-empty"),
+        );
+        let mut track = crate::video::decode::VideoTrack::open(&v.file)?;
+        let frames = track.frames(lo, hi).map_err(|e| {
+            Error::msg(format!(
+                "video feature `{name}` (episode from_timestamp {}): {e}",
+                v.from_timestamp
+            ))
+        })?;
+        let png = idx
+            .iter()
+            .map(|&k| png_fast(&frames[k - lo]))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Values::Images(png))
+    }
+
+    /// Features stored as mp4 video.
     pub fn video_keys(&self) -> Vec<&str> {
         self.info
             .features

@@ -7,6 +7,7 @@
 //! done but not consumed), i.e. about `buffer x windows_per_episode x WindowSpec::window_bytes()`
 //! (49x3x256x256 f32 = 38.5 MB per window at the default spec).
 
+use super::augment::{augment_windows, AugmentConfig};
 use super::source::OpenedDataset;
 use super::stats::NormStats;
 use super::window::{make_windows, Window, WindowSpec};
@@ -147,13 +148,14 @@ fn run_job(
     stats: &NormStats,
     spec: &WindowSpec,
     per_ep: usize,
+    augment: &AugmentConfig,
     job: &Job,
 ) -> Result<Vec<Window>> {
     let d = &mix[job.ds].dataset;
     let (raw, std) = d.episode(job.episode)?;
     let st = stats.get(&d.name).map(|s| &s.action);
     let s = starts(std.actions.len(), per_ep, job.seed);
-    make_windows(
+    let mut windows = make_windows(
         &d.name,
         job.episode,
         &raw,
@@ -163,7 +165,9 @@ fn run_job(
         spec,
         st,
         &s,
-    )
+    )?;
+    augment_windows(&mut windows, spec, augment, job.seed);
+    Ok(windows)
 }
 
 /// The stream of windows; dropping it stops the workers.
@@ -184,7 +188,21 @@ impl Loader {
         spec: WindowSpec,
         cfg: &LoaderConfig,
     ) -> Result<Self> {
+        Self::with_augment(mix, stats, spec, cfg, AugmentConfig::default())
+    }
+
+    /// [`Loader::new`] with image augmentation ([`super::augment`]; off unless
+    /// `augment.enabled`): one parameter set per window, drawn from the visit's seed.
+    pub fn with_augment(
+        mix: Vec<MixtureEntry>,
+        stats: NormStats,
+        spec: WindowSpec,
+        cfg: &LoaderConfig,
+        augment: AugmentConfig,
+    ) -> Result<Self> {
         spec.validate()?;
+        augment.validate()?;
+        let augment = Arc::new(augment);
         if mix.is_empty()
             || mix
                 .iter()
@@ -214,10 +232,11 @@ impl Loader {
             let (jtx, jrx) = sync_channel::<Job>(per_worker);
             let (rtx, rrx) = sync_channel::<Result<Vec<Window>>>(per_worker);
             let (mix, stats, spec) = (mix.clone(), stats.clone(), spec.clone());
+            let augment = augment.clone();
             let per_ep = cfg.windows_per_episode;
             handles.push(std::thread::spawn(move || {
                 for job in jrx {
-                    let r = run_job(&mix, &stats, &spec, per_ep, &job);
+                    let r = run_job(&mix, &stats, &spec, per_ep, &augment, &job);
                     if rtx.send(r).is_err() {
                         return;
                     }

@@ -6,11 +6,14 @@
 //! [`registry`]) → [`stats`] (bounds-q99 normalisation) → [`window`] (frames + action chunk
 //! with padding masks) → [`loader`] (seeded weighted mixture on a bounded worker pool).
 
+pub mod augment;
 pub mod example;
 pub mod features;
 pub mod image;
+pub mod latent_cache;
 pub mod lerobot;
 pub mod loader;
+pub mod preprocess;
 pub mod registry;
 pub mod rlds;
 pub mod source;

@@ -3,10 +3,13 @@
 //! (`model.safetensors`, or shards + index) and `norm_stats.json`; or a released SAT
 //! checkpoint (`pretrain_ckpt_light.pt` / a SAT directory) used directly with a config preset.
 //!
-//! Component sources are local paths (relative to the bundle) or Hugging Face hub ids, which
-//! are looked up in the local hub cache (`$HF_HOME/hub`, default `~/.cache/huggingface/hub`);
-//! nothing is downloaded at run time, and a miss names the files needed and where we looked.
+//! Component sources (and the checkpoint itself) are local paths (relative to the bundle) or
+//! Hugging Face hub ids `org/name[@revision][:subfolder]`, resolved by [`super::hub`]: local
+//! path, then the hub cache (`$HF_HUB_CACHE` / `$HF_HOME/hub`), then a download of only the
+//! needed files unless offline (`HF_HUB_OFFLINE=1`, `--offline`); a miss names the files needed,
+//! the repo and revision, and where we looked.
 
+use super::hub::{self, HubId, HubOptions, Kind};
 use crate::config::Config;
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -32,36 +35,53 @@ impl Component {
         }
     }
 
-    /// Files (relative to a hub snapshot) that mark the component, most specific first.
-    fn hub_markers(self) -> &'static [&'static str] {
+    /// What the hub must provide for the component (default subfolder of a diffusers
+    /// pipeline repo, then the repo root).
+    fn hub_kind(self) -> Kind {
         match self {
-            Component::TextEncoder => &["text_encoder/config.json", "config.json"],
-            Component::Vae => &["vae/config.json", "config.json"],
-            Component::Tokenizer => &[
-                "tokenizer/tokenizer.json",
-                "tokenizer/spiece.model",
-                "tokenizer.json",
-                "spiece.model",
-            ],
+            Component::TextEncoder => Kind::Model {
+                default_subfolder: Some("text_encoder"),
+                stems: &["model"],
+                optional: &[],
+            },
+            Component::Vae => Kind::Model {
+                default_subfolder: Some("vae"),
+                stems: &["diffusion_pytorch_model"],
+                optional: &[],
+            },
+            Component::Tokenizer => Kind::Tokenizer,
         }
     }
 }
 
-/// Whether `s` has the shape of a hub repo id (`org/name`).
+/// A videovla bundle on the hub: `config.json`, `model.safetensors` (or index + shards) and,
+/// when the repo has it, `norm_stats.json`.
+const BUNDLE_KIND: Kind = Kind::Model {
+    default_subfolder: None,
+    stems: &["model"],
+    optional: &[NORM_STATS_FILE],
+};
+
+/// Whether `s` has the shape of a hub repo id (`org/name[@rev][:subfolder]`).
+#[cfg(test)]
 fn looks_like_hub_id(s: &str) -> bool {
-    let parts: Vec<&str> = s.split('/').collect();
-    parts.len() == 2
-        && parts.iter().all(|p| {
-            !p.is_empty()
-                && !p.starts_with('.')
-                && p.chars()
-                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
-        })
+    hub::parse_hub_id(s).is_some()
 }
 
 /// Resolves a component source to a local path: an existing path (absolute, or relative to
-/// `base`), else a hub id found in the local Hugging Face cache.
+/// `base`), else a hub id (cache, then download unless offline), with the environment's
+/// [`HubOptions`].
 pub fn resolve_source(source: &str, base: &Path, component: Component) -> Result<PathBuf> {
+    resolve_source_with(source, base, component, &HubOptions::from_env())
+}
+
+/// [`resolve_source`] with explicit hub options.
+pub fn resolve_source_with(
+    source: &str,
+    base: &Path,
+    component: Component,
+    opts: &HubOptions,
+) -> Result<PathBuf> {
     let direct = Path::new(source);
     let candidates = if direct.is_absolute() {
         vec![direct.to_path_buf()]
@@ -71,7 +91,7 @@ pub fn resolve_source(source: &str, base: &Path, component: Component) -> Result
     if let Some(p) = candidates.iter().find(|p| p.exists()) {
         return Ok(p.clone());
     }
-    if !looks_like_hub_id(source) {
+    let Some(id) = hub::parse_hub_id(source) else {
         return Err(Error::msg(format!(
             "{} `{source}`: no such file or directory (looked at {})",
             component.what(),
@@ -81,24 +101,30 @@ pub fn resolve_source(source: &str, base: &Path, component: Component) -> Result
                 .collect::<Vec<_>>()
                 .join(", ")
         )));
-    }
-    let cache = hf_hub::Cache::from_env();
-    let repo = cache.repo(hf_hub::Repo::model(source.to_string()));
-    for marker in component.hub_markers() {
-        if let Some(p) = repo.get(marker) {
-            return Ok(match component {
-                Component::Tokenizer => p,
-                _ => p.parent().map(Path::to_path_buf).unwrap_or(p),
-            });
+    };
+    hub::resolve(&id, component.hub_kind(), component.what(), opts)
+}
+
+/// The hub repo a resolved bundle root came from, when it sits in the hub cache
+/// (`.../models--org--name/snapshots/<commit>`), so relative component sources of a hub bundle
+/// (`"vae": "vae"`) resolve to the same repo and commit.
+fn hub_origin(root: &Path, opts: &HubOptions) -> Option<HubId> {
+    let rel = root.strip_prefix(&opts.cache_dir).ok()?;
+    let parts: Vec<String> = rel
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    match parts.as_slice() {
+        [repo, snap, commit] if snap == "snapshots" => {
+            let name = repo.strip_prefix("models--")?.replacen("--", "/", 1);
+            Some(HubId {
+                repo: name,
+                revision: commit.clone(),
+                subfolder: None,
+            })
         }
+        _ => None,
     }
-    Err(Error::msg(format!(
-        "{} `{source}`: not a local path and not in the Hugging Face cache {} (needed one of: {}; videovla does not \
-         download at run time: fetch it with `huggingface-cli download {source}` or pass a local directory)",
-        component.what(),
-        cache.path().join(format!("models--{}", source.replace('/', "--"))).display(),
-        component.hub_markers().join(", "),
-    )))
 }
 
 /// Where the DiT weights are.
@@ -134,8 +160,22 @@ pub struct BundleOverrides {
 
 impl Bundle {
     /// Opens a bundle directory, or a released SAT checkpoint (`.pt` file / SAT directory) with
-    /// the `videovla-5b` preset (or `--config`).
+    /// the `videovla-5b` preset (or `--config`), with the environment's [`HubOptions`].
     pub fn open(path: &Path, o: &BundleOverrides) -> Result<Self> {
+        Self::open_with(path, o, &HubOptions::from_env())
+    }
+
+    /// [`Bundle::open`] with explicit hub options; `path` may be a hub id of a videovla bundle
+    /// repo (`org/name[@rev]`; config.json, model.safetensors or shards, norm_stats.json).
+    pub fn open_with(path: &Path, o: &BundleOverrides, hub_opts: &HubOptions) -> Result<Self> {
+        let resolved;
+        let path = match path.to_str().and_then(hub::parse_hub_id) {
+            Some(id) if !path.exists() => {
+                resolved = hub::resolve(&id, BUNDLE_KIND, "checkpoint", hub_opts)?;
+                resolved.as_path()
+            }
+            _ => path,
+        };
         if !path.exists() {
             return Err(Error::checkpoint(path, "no such file or directory"));
         }
@@ -188,6 +228,30 @@ impl Bundle {
             let files = crate::checkpoint::weight_files(path)?;
             (path.to_path_buf(), config, DitWeights::Safetensors(files))
         };
+        let origin = hub_origin(&root, hub_opts);
+        let by_source = |s: &str, c: Component| -> Result<PathBuf> {
+            match &origin {
+                // A relative source of a hub bundle missing locally: the same repo and commit,
+                // as a subfolder (a tokenizer file names its folder).
+                Some(id)
+                    if Path::new(s).is_relative()
+                        && !root.join(s).exists()
+                        && hub::parse_hub_id(s).is_none() =>
+                {
+                    let mut sub = Path::new(s.trim_matches('/'));
+                    if c == Component::Tokenizer && sub.extension().is_some() {
+                        sub = sub.parent().unwrap_or(Path::new(""));
+                    }
+                    let sub = sub.to_string_lossy().into_owned();
+                    let id = HubId {
+                        subfolder: (!sub.is_empty()).then_some(sub),
+                        ..id.clone()
+                    };
+                    hub::resolve(&id, c.hub_kind(), c.what(), hub_opts)
+                }
+                _ => resolve_source_with(s, &root, c, hub_opts),
+            }
+        };
         let need = |over: &Option<String>, cfg: &Option<String>, c: Component| -> Result<PathBuf> {
             let s = over.as_ref().or(cfg.as_ref()).ok_or_else(|| {
                 Error::msg(format!(
@@ -200,7 +264,7 @@ impl Bundle {
                     }
                 ))
             })?;
-            resolve_source(s, &root, c)
+            by_source(s, c)
         };
         let text_encoder = need(&o.text_encoder, &config.text.source, Component::TextEncoder)?;
         let tok_src = o
@@ -208,7 +272,7 @@ impl Bundle {
             .clone()
             .or_else(|| config.text.tokenizer.clone());
         let tokenizer = match tok_src {
-            Some(s) => resolve_source(&s, &root, Component::Tokenizer)?,
+            Some(s) => by_source(&s, Component::Tokenizer)?,
             None => text_encoder.clone(),
         };
         let vae = need(&o.vae, &config.vae.source, Component::Vae)?;
@@ -229,10 +293,33 @@ impl Bundle {
 mod tests {
     use super::*;
 
+    /// Offline options on a tempdir cache: no test touches the network or the environment.
+    fn offline(cache: &Path) -> HubOptions {
+        HubOptions {
+            cache_dir: cache.to_path_buf(),
+            offline: true,
+            progress: false,
+        }
+    }
+
+    fn fake_repo(cache: &Path, repo: &str, rev: &str, files: &[(&str, &str)]) -> PathBuf {
+        let root = cache.join(format!("models--{}", repo.replace('/', "--")));
+        let snap = root.join("snapshots").join(rev);
+        for (f, body) in files {
+            let p = snap.join(f);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, body).unwrap();
+        }
+        std::fs::create_dir_all(root.join("refs")).unwrap();
+        std::fs::write(root.join("refs/main"), rev).unwrap();
+        snap
+    }
+
     #[test]
     fn hub_ids_are_recognised() {
         assert!(looks_like_hub_id("google/t5-v1_1-xxl"));
         assert!(looks_like_hub_id("THUDM/CogVideoX-5b-I2V"));
+        assert!(looks_like_hub_id("THUDM/CogVideoX-5b-I2V:vae"));
         assert!(!looks_like_hub_id("./vae"));
         assert!(!looks_like_hub_id("/abs/vae"));
         assert!(!looks_like_hub_id("a/b/c"));
@@ -241,21 +328,25 @@ mod tests {
     #[test]
     fn missing_sources_name_paths_and_cache() {
         let dir = tempfile::tempdir().unwrap();
-        let e = resolve_source("no-such-dir", dir.path(), Component::Vae)
+        let o = offline(&dir.path().join("hub"));
+        let e = resolve_source_with("no-such-dir", dir.path(), Component::Vae, &o)
             .unwrap_err()
             .to_string();
         assert!(e.contains("VAE") && e.contains("no-such-dir"), "{e}");
-        std::env::set_var("HF_HOME", dir.path());
-        let e = resolve_source("org/missing-model", dir.path(), Component::TextEncoder)
+        let e = resolve_source_with("org/missing-model", dir.path(), Component::TextEncoder, &o)
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("models--org--missing-model") && e.contains("config.json"),
+            e.contains("models--org--missing-model")
+                && e.contains("text_encoder/config.json")
+                && e.contains("model.safetensors.index.json")
+                && e.contains("revision main")
+                && e.contains("HF_HUB_OFFLINE"),
             "{e}"
         );
         std::fs::create_dir_all(dir.path().join("vae")).unwrap();
         assert_eq!(
-            resolve_source("vae", dir.path(), Component::Vae).unwrap(),
+            resolve_source_with("vae", dir.path(), Component::Vae, &o).unwrap(),
             dir.path().join("vae")
         );
     }
@@ -263,17 +354,88 @@ mod tests {
     #[test]
     fn hub_cache_hits_resolve_to_snapshot_dirs() {
         let dir = tempfile::tempdir().unwrap();
-        let repo = dir.path().join("hub").join("models--org--model");
-        let snap = repo.join("snapshots").join("abc123");
-        std::fs::create_dir_all(snap.join("vae")).unwrap();
-        std::fs::write(snap.join("vae/config.json"), "{}").unwrap();
-        std::fs::create_dir_all(repo.join("refs")).unwrap();
-        std::fs::write(repo.join("refs/main"), "abc123").unwrap();
-        let cache = hf_hub::Cache::new(dir.path().join("hub"));
-        let got = cache
-            .repo(hf_hub::Repo::model("org/model".into()))
-            .get("vae/config.json")
-            .unwrap();
-        assert_eq!(got, snap.join("vae/config.json"));
+        let cache = dir.path().join("hub");
+        let snap = fake_repo(
+            &cache,
+            "org/model",
+            "abc123",
+            &[
+                ("vae/config.json", "{}"),
+                ("vae/diffusion_pytorch_model.safetensors", ""),
+                ("tokenizer/tokenizer.json", "{}"),
+            ],
+        );
+        let o = offline(&cache);
+        let base = dir.path();
+        assert_eq!(
+            resolve_source_with("org/model", base, Component::Vae, &o).unwrap(),
+            snap.join("vae")
+        );
+        assert_eq!(
+            resolve_source_with("org/model", base, Component::Tokenizer, &o).unwrap(),
+            snap.join("tokenizer/tokenizer.json")
+        );
+        // The config.json alone (weights not cached) is not a hit: the weights are named.
+        fake_repo(&cache, "org/cfg-only", "r", &[("vae/config.json", "{}")]);
+        let e = resolve_source_with("org/cfg-only", base, Component::Vae, &o)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("vae/diffusion_pytorch_model.safetensors"), "{e}");
+        // A local path wins over the hub id.
+        std::fs::create_dir_all(base.join("org/model")).unwrap();
+        assert_eq!(
+            resolve_source_with("org/model", base, Component::Vae, &o).unwrap(),
+            base.join("org/model")
+        );
+    }
+
+    #[test]
+    fn hub_origin_of_snapshot_roots() {
+        let o = offline(Path::new("/c/hub"));
+        let id = hub_origin(Path::new("/c/hub/models--org--a--b/snapshots/abc"), &o).unwrap();
+        assert_eq!(
+            (id.repo.as_str(), id.revision.as_str()),
+            ("org/a--b", "abc")
+        );
+        assert!(hub_origin(Path::new("/c/hub/models--org--a/refs"), &o).is_none());
+        assert!(hub_origin(Path::new("/elsewhere/x"), &o).is_none());
+    }
+
+    #[test]
+    fn bundle_checkpoint_from_the_hub_cache() {
+        // The tiny bundle's files copied into a fake cache snapshot; its relative component
+        // sources resolve inside the same snapshot.
+        let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/tiny-videovla");
+        let dir = tempfile::tempdir().unwrap();
+        let cache = dir.path().join("hub");
+        let snap = cache.join("models--org--tiny/snapshots/c0ffee");
+        copy_dir(&tiny, &snap);
+        std::fs::create_dir_all(cache.join("models--org--tiny/refs")).unwrap();
+        std::fs::write(cache.join("models--org--tiny/refs/main"), "c0ffee").unwrap();
+        let o = offline(&cache);
+        let b = Bundle::open_with(Path::new("org/tiny"), &BundleOverrides::default(), &o).unwrap();
+        assert_eq!(b.root, snap);
+        assert!(b.vae.starts_with(&snap) && b.text_encoder.starts_with(&snap));
+        assert_eq!(b.norm_stats, Some(snap.join(NORM_STATS_FILE)));
+        let e = Bundle::open_with(Path::new("org/absent"), &BundleOverrides::default(), &o)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("checkpoint") && e.contains("model.safetensors"),
+            "{e}"
+        );
+    }
+
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            let dst = to.join(e.file_name());
+            if e.file_type().unwrap().is_dir() {
+                copy_dir(&e.path(), &dst);
+            } else {
+                std::fs::copy(e.path(), dst).unwrap();
+            }
+        }
     }
 }

@@ -5,10 +5,14 @@
 //! the DiT (mmap'd/loaded in the chosen dtype) samples; the VAE decoder runs only for `imagine`.
 
 pub mod bundle;
+pub mod hub;
 pub mod norm;
 pub mod observation;
 
-pub use bundle::{resolve_source, Bundle, BundleOverrides, Component, DitWeights};
+pub use bundle::{
+    resolve_source, resolve_source_with, Bundle, BundleOverrides, Component, DitWeights,
+};
+pub use hub::HubOptions;
 pub use observation::{load_observation, observation_tensor};
 
 /// The robot id the released `sample_video_action.py` passes (it uses `action_dim`, 7).

@@ -52,6 +52,8 @@ pub struct PolicyReply {
     /// `[K][D]` as the model outputs them (normalised).
     pub raw_actions: Vec<Vec<f32>>,
     pub unnorm_key: Option<String>,
+    /// Order of the action dims (from the norm stats; translation-first without stats).
+    pub action_order: crate::data::transforms::ActionOrder,
     pub seed: u64,
     pub robot_id: u32,
     pub model_calls: usize,
@@ -172,6 +174,10 @@ impl LoadedPolicy {
             (None, None) => None,
         };
         let unnorm = unnorm.map(|(k, s)| (k.to_string(), s.clone()));
+        let action_order = match (&self.stats, &unnorm) {
+            (Some(f), Some((k, _))) => f.stats.get(k).map(|d| d.action_order).unwrap_or_default(),
+            _ => Default::default(),
+        };
         let mut opts = self.opts.clone();
         opts.seed = req.seed.unwrap_or(opts.seed);
         opts.robot_id = robot_id;
@@ -214,6 +220,7 @@ impl LoadedPolicy {
             actions,
             raw_actions,
             unnorm_key: unnorm.map(|(k, _)| k),
+            action_order,
             seed: opts.seed,
             robot_id,
             model_calls,

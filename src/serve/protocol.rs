@@ -1,8 +1,9 @@
 //! Wire formats: openpi observations/replies (msgpack-numpy) and the OpenVLA-style `POST /act`
 //! JSON body. Everything here is pure: bytes in, a [`PolicyRequest`] or bytes out.
 
+use super::closed_loop::{StepInput, StepReply};
 use super::msgpack_numpy::{self as mn, NdArray};
-use super::policy::{PolicyReply, PolicyRequest};
+use super::policy::{PolicyReply, PolicyRequest, ServerTiming};
 use crate::data::image::{decode_rgb, Rgb8};
 use crate::pipeline::observation::check_size;
 use crate::{Error, Result};
@@ -11,6 +12,8 @@ use rmpv::Value;
 
 /// Keys of the camera image, first match wins (openpi LIBERO style first).
 pub const IMAGE_KEYS: [&str; 2] = ["observation/image", "image"];
+/// Longest `session` name accepted on `POST /act`.
+pub const MAX_SESSION_NAME: usize = 256;
 /// Keys of the instruction.
 pub const PROMPT_KEYS: [&str; 3] = ["prompt", "instruction", "task_description"];
 
@@ -138,6 +141,114 @@ pub fn decode_observation(bytes: &[u8]) -> Result<PolicyRequest> {
     parse_observation(&mn::decode(bytes)?)
 }
 
+/// The closed-loop keys a request may carry besides the observation.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoopKeys {
+    /// `reset`: start a new episode with this observation.
+    pub reset: bool,
+    /// `executed`: chunk mode, how many actions of the previous chunk were executed.
+    pub executed: Option<usize>,
+    /// `session` (`POST /act` only): names the episode state kept between HTTP requests.
+    pub session: Option<String>,
+}
+
+impl LoopKeys {
+    pub fn step_input(&self, instruction: &str) -> StepInput {
+        StepInput {
+            instruction: instruction.to_string(),
+            reset: self.reset,
+            executed: self.executed,
+        }
+    }
+}
+
+fn loop_keys(map: &[(Value, Value)]) -> Result<LoopKeys> {
+    let reset = match mn::map_get(map, "reset") {
+        None | Some(Value::Nil) => false,
+        Some(Value::Boolean(b)) => *b,
+        Some(v) => match mn::as_i128(v) {
+            Some(0) => false,
+            Some(1) => true,
+            _ => {
+                return Err(Error::msg(format!(
+                    "`reset` must be a bool, found {}",
+                    describe(v)
+                )))
+            }
+        },
+    };
+    let executed = optional_uint(map, "executed", u32::MAX as u64)?.map(|n| n as usize);
+    Ok(LoopKeys {
+        reset,
+        executed,
+        session: None,
+    })
+}
+
+/// Decodes one binary websocket frame into a request plus its closed-loop keys.
+pub fn decode_step(bytes: &[u8]) -> Result<(PolicyRequest, LoopKeys)> {
+    let v = mn::decode(bytes)?;
+    let req = parse_observation(&v)?;
+    let keys = loop_keys(v.as_map().map(Vec::as_slice).unwrap_or_default())?;
+    Ok((req, keys))
+}
+
+/// The closed-loop reply frame: `actions` (unnormalised, `[K, 7]` in chunk mode, `[1, 7]`
+/// otherwise), `robot_actions` (post-processed `[world_vector, rot_axangle, gripper]`, same
+/// rows), `chunk` / `raw_actions` (the plan: unnormalised and model output, `[K, 7]`), `mode`,
+/// `replanned`, `reset`, `step`, `queued`, `server_timing` (zeros when served from the queue).
+pub fn encode_step_reply(r: &StepReply, robot: &str) -> Vec<u8> {
+    let s = Value::from;
+    let c = &r.chunk;
+    let timing = if r.replanned {
+        timing_value(c)
+    } else {
+        mn::from_json(&serde_json::to_value(ServerTiming::default()).unwrap_or_default())
+    };
+    mn::encode(&Value::Map(vec![
+        (s("actions"), mn::f32_matrix(&r.actions)),
+        (s("robot_actions"), mn::f32_matrix(&r.robot_actions)),
+        (s("raw_actions"), mn::f32_matrix(&c.raw_actions)),
+        (s("chunk"), mn::f32_matrix(&c.actions)),
+        (s("mode"), s(r.mode)),
+        (s("robot"), s(robot)),
+        (s("replanned"), Value::Boolean(r.replanned)),
+        (s("reset"), Value::Boolean(r.reset)),
+        (s("step"), Value::from(r.step)),
+        (s("queued"), Value::from(r.queued as u64)),
+        (s("server_timing"), timing),
+        (
+            s("unnorm_key"),
+            c.unnorm_key.as_deref().map_or(Value::Nil, Value::from),
+        ),
+        (s("seed"), Value::from(c.seed)),
+        (s("robot_id"), Value::from(c.robot_id)),
+    ]))
+}
+
+/// The `/act` JSON of a closed-loop reply (same keys as [`encode_step_reply`]).
+pub fn act_step_reply(r: &StepReply, robot: &str, session: Option<&str>) -> serde_json::Value {
+    let c = &r.chunk;
+    serde_json::json!({
+        "actions": r.actions,
+        "robot_actions": r.robot_actions,
+        "raw_actions": c.raw_actions,
+        "chunk": c.actions,
+        "mode": r.mode,
+        "robot": robot,
+        "replanned": r.replanned,
+        "reset": r.reset,
+        "step": r.step,
+        "queued": r.queued,
+        "session": session,
+        "unnorm_key": c.unnorm_key,
+        "seed": c.seed,
+        "robot_id": c.robot_id,
+        "model_calls": if r.replanned { c.model_calls } else { 0 },
+        "server_timing": if r.replanned { c.timing.clone() } else { ServerTiming::default() },
+    })
+}
+
 fn timing_value(r: &PolicyReply) -> Value {
     mn::from_json(&serde_json::to_value(&r.timing).unwrap_or_default())
 }
@@ -223,6 +334,12 @@ pub fn image_from_json(v: &serde_json::Value) -> Result<Rgb8> {
 
 /// A `POST /act` JSON body -> a request.
 pub fn parse_act(body: &[u8]) -> Result<PolicyRequest> {
+    Ok(parse_act_step(body)?.0)
+}
+
+/// A `POST /act` JSON body -> a request plus its closed-loop keys (`reset`, `executed`,
+/// `session`).
+pub fn parse_act_step(body: &[u8]) -> Result<(PolicyRequest, LoopKeys)> {
     let v: serde_json::Value =
         serde_json::from_slice(body).map_err(|e| Error::msg(format!("body is not JSON: {e}")))?;
     let o = v.as_object().ok_or_else(|| {
@@ -260,13 +377,37 @@ pub fn parse_act(body: &[u8]) -> Result<PolicyRequest> {
                 .to_string(),
         ),
     };
-    Ok(PolicyRequest {
-        image,
-        instruction,
-        robot_id: uint("robot_id", u32::MAX as u64)?.map(|r| r as u32),
-        seed: uint("seed", u64::MAX)?,
-        unnorm_key,
-    })
+    let reset = match o.get("reset") {
+        None | Some(serde_json::Value::Null) => false,
+        Some(serde_json::Value::Bool(b)) => *b,
+        Some(x) => return Err(Error::msg(format!("`reset` must be a bool, found {x}"))),
+    };
+    let session = match o.get("session") {
+        None | Some(serde_json::Value::Null) => None,
+        Some(serde_json::Value::String(s)) if !s.is_empty() && s.len() <= MAX_SESSION_NAME => {
+            Some(s.clone())
+        }
+        Some(x) => {
+            return Err(Error::msg(format!(
+            "`session` must be a non-empty string of at most {MAX_SESSION_NAME} bytes, found {x}"
+        )))
+        }
+    };
+    let keys = LoopKeys {
+        reset,
+        executed: uint("executed", u32::MAX as u64)?.map(|n| n as usize),
+        session,
+    };
+    Ok((
+        PolicyRequest {
+            image,
+            instruction,
+            robot_id: uint("robot_id", u32::MAX as u64)?.map(|r| r as u32),
+            seed: uint("seed", u64::MAX)?,
+            unnorm_key,
+        },
+        keys,
+    ))
 }
 
 /// The `/act` reply: `actions` [K][D] (robot units), `raw_actions`, `server_timing`, ...
@@ -342,6 +483,49 @@ mod tests {
         .to_string();
         assert!(e.contains("seed"), "{e}");
         assert!(decode_observation(b"\x93\x01").is_err());
+    }
+
+    #[test]
+    fn closed_loop_keys_parse() {
+        let img = mn::ndarray_value("|u1", &[20, 30, 3], vec![0; 1800]);
+        let (_, k) = decode_step(&obs(vec![
+            ("image", img.clone()),
+            ("prompt", Value::from("go")),
+            ("reset", Value::Boolean(true)),
+            ("executed", Value::from(3)),
+        ]))
+        .unwrap();
+        assert_eq!((k.reset, k.executed), (true, Some(3)));
+        let (_, k) = decode_step(&obs(vec![
+            ("image", img.clone()),
+            ("prompt", Value::from("go")),
+        ]))
+        .unwrap();
+        assert_eq!(k, LoopKeys::default());
+        let e = decode_step(&obs(vec![
+            ("image", img),
+            ("prompt", Value::from("go")),
+            ("reset", Value::from("yes")),
+        ]))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("reset"), "{e}");
+        let rows: Vec<Vec<[u8; 3]>> = vec![vec![[1, 2, 3]; 16]; 16];
+        let (_, k) = parse_act_step(
+            serde_json::json!({"image": rows, "instruction": "go", "session": "ep1", "reset": true})
+                .to_string()
+                .as_bytes(),
+        )
+        .unwrap();
+        assert_eq!((k.session.as_deref(), k.reset), (Some("ep1"), true));
+        let e = parse_act_step(
+            serde_json::json!({"image": rows, "instruction": "go", "session": 3})
+                .to_string()
+                .as_bytes(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("session"), "{e}");
     }
 
     #[test]

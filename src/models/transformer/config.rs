@@ -2,6 +2,7 @@
 //! action fields. The same struct reads the real diffusers file (its keys are all listed, so an
 //! unknown key is an error rather than silently ignored) and our presets in `configs/`.
 
+use super::lora::LoraConfig;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -210,6 +211,10 @@ pub struct TransformerConfig {
     /// (diffusers); the released SAT `FinalLayerMixin_withact` uses 1e-6.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub final_norm_eps: Option<f64>,
+    /// LoRA adapters on the attention / FFN linears (`lora_A`/`lora_B` per adapted module, PEFT
+    /// naming). None = the plain model (keys and numerics unchanged).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lora: Option<LoraConfig>,
 }
 
 impl Default for TransformerConfig {
@@ -371,6 +376,9 @@ impl TransformerConfig {
                 format!("{:?}", self.objective),
                 "\"joint\" when num_action_tokens is 0 (ablations need action tokens)",
             ));
+        }
+        if let Some(l) = &self.lora {
+            l.validate(&f("lora."))?;
         }
         Ok(())
     }

@@ -5,6 +5,7 @@
 
 use super::config::{RopeGrid, TransformerConfig};
 use super::keymap::{looks_like_sat, sat_to_videovla};
+use super::lora::{is_lora_key, LORA_A_SUFFIX, LORA_B_SUFFIX};
 use super::model::Transformer;
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
@@ -103,6 +104,12 @@ pub fn expected_shapes(cfg: &TransformerConfig) -> BTreeMap<String, Vec<usize>> 
         lin(&mut put, "action_norm_out.linear", te, 2 * d, true);
         norm(&mut put, "action_norm_out.norm", d, affine);
         lin(&mut put, "action_proj_out", d, cfg.action_dim, true);
+    }
+    if let Some(l) = &cfg.lora {
+        for lm in super::lora::lora_modules(cfg) {
+            put(lm.a_name(), vec![l.rank, lm.in_features]);
+            put(lm.b_name(), vec![lm.out_features, l.rank]);
+        }
     }
     m
 }
@@ -461,12 +468,16 @@ pub fn validate_and_fill(
     let mut missing = Vec::new();
     let mut mis_shaped = Vec::new();
     let mut filled = Vec::new();
+    // A checkpoint without any adapter tensor under a LoRA config starts fresh adapters (PEFT
+    // init: B = 0, so the model is unchanged); a partial set is an error like any missing key.
+    let fresh_lora = sd.config.lora.is_some() && !sd.tensors.keys().any(|k| is_lora_key(k));
     for (name, shape) in &want {
         match sd.tensors.get(name) {
             Some(t) if t.dims() == shape.as_slice() => {}
             Some(t) => {
                 mis_shaped.push(format!("{name} (expected {shape:?}, found {:?})", t.dims()))
             }
+            None if fresh_lora && is_lora_key(name) => filled.push(name.clone()),
             None if allow_missing.iter().any(|p| name.starts_with(p.as_str())) => {
                 filled.push(name.clone());
             }
@@ -509,7 +520,12 @@ pub fn validate_and_fill(
     }
     for name in filled {
         let shape = &want[&name];
-        let t = if name.ends_with(".bias") {
+        let t = if name.ends_with(LORA_B_SUFFIX) {
+            Tensor::zeros(shape.as_slice(), DType::F32, device)?
+        } else if name.ends_with(LORA_A_SUFFIX) {
+            let bound = 1.0 / (shape[1] as f32).sqrt();
+            Tensor::rand(-bound, bound, shape.as_slice(), device)?
+        } else if name.ends_with(".bias") {
             Tensor::zeros(shape.as_slice(), DType::F32, device)?
         } else if shape.len() == 1 && name.contains("norm") {
             Tensor::ones(shape.as_slice(), DType::F32, device)?

@@ -6,9 +6,12 @@
 //! the action tokens (`action_proj`, `action_pos_embedding`, `action_robotid_embedding`) share
 //! the video adaLN modulation in every block, get no RoPE, and have their own output head.
 
+pub mod activation;
+pub mod attention;
 pub mod config;
 pub mod keymap;
 pub mod load;
+pub mod lora;
 pub mod model;
 pub mod rope;
 pub mod sincos;
@@ -16,5 +19,6 @@ pub mod synthetic;
 
 pub use config::{AttentionMode, Objective, RopeGrid, TransformerConfig};
 pub use load::{expected_shapes, load, LoadOptions};
+pub use lora::{LoraConfig, LoraLinear};
 pub use model::{DitInputs, DitOutput, Transformer};
 pub use rope::RopeTables;

@@ -2,6 +2,7 @@
 //! the released `DiffusionTransformer_withact` (token layout `[text | video | action]`).
 
 use super::config::{AttentionMode, Objective, TransformerConfig};
+use super::lora::LoraLinear;
 use super::rope::RopeTables;
 use super::sincos::sincos_pos_embed_3d;
 use crate::{Error, Result};
@@ -52,6 +53,11 @@ impl LayerNorm32 {
     /// Returns `dtype`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         Ok(self.forward_f32(x)?.to_dtype(x.dtype())?)
+    }
+
+    /// (weight, bias, eps), for the fused kernels of `attention.rs`.
+    pub(crate) fn params(&self) -> (&Tensor, &Tensor, f64) {
+        (&self.weight, &self.bias, self.eps)
     }
 }
 
@@ -142,10 +148,10 @@ struct Layout {
 
 #[derive(Debug, Clone)]
 struct Attention {
-    to_q: Linear,
-    to_k: Linear,
-    to_v: Linear,
-    to_out: Linear,
+    to_q: LoraLinear,
+    to_k: LoraLinear,
+    to_v: LoraLinear,
+    to_out: LoraLinear,
     norm_q: LayerNorm32,
     norm_k: LayerNorm32,
     heads: usize,
@@ -155,19 +161,17 @@ struct Attention {
 impl Attention {
     fn new(cfg: &TransformerConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.inner_dim();
-        let lin = |name: &str| -> Result<Linear> {
-            Ok(if cfg.attention_bias {
-                candle_nn::linear(d, d, vb.pp(name))?
-            } else {
-                candle_nn::linear_no_bias(d, d, vb.pp(name))?
-            })
+        // LoRA (when configured for this target) under the same prefix: PEFT naming.
+        let lora = |t: &str| cfg.lora.as_ref().filter(|l| l.targets(t));
+        let lin = |name: &str| -> Result<LoraLinear> {
+            LoraLinear::new(d, d, cfg.attention_bias, lora(name), vb.pp(name))
         };
         let hd = cfg.attention_head_dim;
         Ok(Self {
             to_q: lin("to_q")?,
             to_k: lin("to_k")?,
             to_v: lin("to_v")?,
-            to_out: candle_nn::linear(d, d, vb.pp("to_out").pp("0"))?,
+            to_out: LoraLinear::new(d, d, true, lora("to_out"), vb.pp("to_out").pp("0"))?,
             norm_q: LayerNorm32::new(hd, QK_NORM_EPS, true, vb.pp("norm_q"))?,
             norm_k: LayerNorm32::new(hd, QK_NORM_EPS, true, vb.pp("norm_k"))?,
             heads: cfg.num_attention_heads,
@@ -190,9 +194,22 @@ impl Attention {
                 .transpose(1, 2)?
                 .contiguous()?)
         };
-        let q = split(self.to_q.forward(x)?)?;
-        let k = split(self.to_k.forward(x)?)?;
-        let v = split(self.to_v.forward(x)?)?;
+        let (q, k, v) = (
+            self.to_q.forward(x)?,
+            self.to_k.forward(x)?,
+            self.to_v.forward(x)?,
+        );
+        // Inference on CPU: fused QK-norm/RoPE + tiled attention (attention.rs); the causal mask
+        // hides the action keys from the first text + video rows.
+        let fused_rope = rope.map(|r| (r, lay.text, lay.video));
+        let limit = mask.map(|_| lay.text + lay.video);
+        let (nq, nk) = (self.norm_q.params(), self.norm_k.params());
+        if let Some(o) =
+            super::attention::fused_attention(&q, &k, &v, self.heads, nq, nk, fused_rope, limit)?
+        {
+            return Ok(self.to_out.forward(&o)?);
+        }
+        let (q, k, v) = (split(q)?, split(k)?, split(v)?);
         // QK LayerNorm then RoPE, both in f32 (diffusers applies RoPE on `.float()`).
         let mut q = self.norm_q.forward_f32(&q)?;
         let mut k = self.norm_k.forward_f32(&k)?;
@@ -233,22 +250,25 @@ impl Attention {
 
 #[derive(Debug, Clone)]
 struct FeedForward {
-    proj_in: Linear,
-    proj_out: Linear,
+    proj_in: LoraLinear,
+    proj_out: LoraLinear,
 }
 
 impl FeedForward {
     fn new(cfg: &TransformerConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.inner_dim();
+        let lora = cfg.lora.as_ref().filter(|l| l.targets("ff"));
         Ok(Self {
-            proj_in: candle_nn::linear(d, 4 * d, vb.pp("net").pp("0").pp("proj"))?,
-            proj_out: candle_nn::linear(4 * d, d, vb.pp("net").pp("2"))?,
+            proj_in: LoraLinear::new(d, 4 * d, true, lora, vb.pp("net").pp("0").pp("proj"))?,
+            proj_out: LoraLinear::new(4 * d, d, true, lora, vb.pp("net").pp("2"))?,
         })
     }
 
     /// `FeedForward(activation_fn="gelu-approximate")`: tanh GELU.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.proj_out.forward(&self.proj_in.forward(x)?.gelu()?)?)
+        Ok(self
+            .proj_out
+            .forward(&super::activation::gelu_tanh(&self.proj_in.forward(x)?)?)?)
     }
 }
 

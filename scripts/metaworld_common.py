@@ -1,0 +1,176 @@
+"""Shared Meta-World setup for scripts/metaworld_demos.py (recording) and scripts/metaworld_eval.py
+(closed-loop evaluation): the tasks and their scripted experts, the instruction templates, the
+camera and resolution, the offscreen renderer settings, and the 4-D <-> 7-D action mapping.
+
+Runs in the Meta-World venv (scripts/requirements-metaworld.txt); imports neither TensorFlow nor
+anything of the Rust project.
+
+Action convention (videovla / OpenVLA 7-D, translation first):
+    [dx, dy, dz, droll, dpitch, dyaw, gripper]
+    dx, dy, dz   = Meta-World's xyz action clipped to its action space [-1, 1] (the env multiplies it
+                   by `action_scale` = 1/100, so 1.0 = a 1 cm mocap displacement per step), unscaled
+    droll..dyaw  = 0 (Meta-World's Sawyer keeps a fixed gripper orientation)
+    gripper      = (1 - grab_effort) / 2, grab_effort in [-1, 1] being Meta-World's 4th action
+                   (+1 closes the fingers, -1 opens them): 1 = open, 0 = closed, as in the OXE
+                   convention; in-between efforts stay in-between (push's 0.6 -> 0.2)
+The mapping is linear and exactly inverted by `vla_to_mw` (grab_effort = 1 - 2 * gripper).
+"""
+
+from __future__ import annotations
+
+import os
+
+# MuJoCo picks its GL backend at import time: EGL (Mesa, no display needed) unless the caller set
+# one (MUJOCO_GL=osmesa works too, ~2x slower). Must happen before `import mujoco`.
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+# Task name -> (scripted expert class in metaworld.policies, instruction phrasings).
+# The first phrasing is the canonical one (used by the evaluation unless --instruction-index says
+# otherwise); demos cycle through all of them.
+TASKS: dict[str, tuple[str, list[str]]] = {
+    "reach-v3": (
+        "SawyerReachV3Policy",
+        ["reach the goal", "move the gripper to the target", "reach the target position"],
+    ),
+    "push-v3": (
+        "SawyerPushV3Policy",
+        ["push the puck to the goal", "push the red puck to the target", "slide the puck to the green dot"],
+    ),
+    "drawer-open-v3": (
+        "SawyerDrawerOpenV3Policy",
+        ["open the drawer", "pull the drawer open", "pull out the green drawer"],
+    ),
+    "button-press-topdown-v3": (
+        "SawyerButtonPressTopdownV3Policy",
+        ["press the button", "push the button down", "press the red button from the top"],
+    ),
+}
+DEFAULT_TASKS = list(TASKS)
+
+# Fixed camera: `corner3` of Meta-World's xyz_base.xml sees the whole table and every task's
+# objects at 96 px (96x96: ~2.7 KB per JPEG frame at quality 80, so ~80 episodes fit in 10 MB). Meta-World's corner cameras are rolled by 180 degrees (the scene comes out
+# upside down through gymnasium's renderer, which already undoes OpenGL's bottom-up rows), so
+# frames are rotated by 180 degrees (`[::-1, ::-1]`), which keeps them a physical camera view
+# (a vertical flip alone would mirror the scene).
+CAMERA = "corner3"
+IMAGE_SIZE = 96
+ROTATE_180 = True
+
+# Meta-World's MT1 task lists (object/goal placements) are drawn from a seed: demos use seed
+# DEMO_SEED, the closed-loop evaluation EVAL_SEED, so evaluation placements are not the training
+# ones. Each MT1 benchmark holds MT1_TASKS placements.
+DEMO_SEED = 0
+EVAL_SEED = 1000
+MT1_TASKS = 50
+
+# Env step = frame_skip 5 x timestep 2.5 ms = 12.5 ms -> 80 Hz simulation control (checked at run
+# time). One videovla step applies its action for ACTION_REPEAT env steps (frame skip), so the
+# dataset and the policy run at CONTROL_HZ = 40 Hz: half the frames to store (the 10 MB budget) and
+# twice the motion per frame; Meta-World's experts succeed as well at 40 Hz (see the README).
+ENV_HZ = 80.0
+ACTION_REPEAT = 2
+CONTROL_HZ = ENV_HZ / ACTION_REPEAT
+ACTION_DIM = 7
+MW_ACTION_DIM = 4
+
+
+def mw_to_vla(a4) -> np.ndarray:
+    """Meta-World 4-D action -> videovla 7-D action (see the module docstring)."""
+    a4 = np.clip(np.asarray(a4, np.float64), -1.0, 1.0)
+    out = np.zeros(ACTION_DIM, np.float32)
+    out[:3] = a4[:3]
+    out[6] = (1.0 - a4[3]) / 2.0
+    return out
+
+
+def vla_to_mw(a7) -> np.ndarray:
+    """videovla 7-D action -> Meta-World 4-D action; rotation dims are ignored (the Sawyer's
+    orientation is fixed), values are clipped to Meta-World's action space."""
+    a7 = np.asarray(a7, np.float64).reshape(-1)
+    if a7.shape[0] != ACTION_DIM:
+        raise ValueError(f"expected a {ACTION_DIM}-D action, got shape {a7.shape}")
+    out = np.empty(MW_ACTION_DIM, np.float32)
+    out[:3] = a7[:3]
+    out[3] = 1.0 - 2.0 * a7[6]
+    return np.clip(out, -1.0, 1.0)
+
+
+def instruction(task: str, index: int) -> str:
+    phrasings = TASKS[task][1]
+    return phrasings[index % len(phrasings)]
+
+
+def expert(task: str):
+    """Meta-World's own scripted policy for `task`."""
+    import metaworld.policies as P
+
+    return getattr(P, TASKS[task][0])()
+
+
+def benchmark(task: str, seed: int):
+    """Meta-World's MT1 benchmark for `task`: its env class and MT1_TASKS seeded placements."""
+    import metaworld
+
+    if task not in TASKS:
+        raise SystemExit(f"unknown task `{task}`; known: {', '.join(TASKS)}")
+    return metaworld.MT1(task, seed=seed)
+
+
+def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
+    """The task's env rendering `size`x`size` RGB from `camera`, shadows and reflections off
+    (cheap and deterministic on a software renderer)."""
+    env = mt1.train_classes[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
+    m = env.model
+    # No reflections, no shadow maps, no multisampling: set before the first render, which creates
+    # the GL context from these values.
+    m.mat_reflectance[:] = 0.0
+    m.light_castshadow[:] = 0
+    m.vis.quality.shadowsize = 0
+    m.vis.quality.offsamples = 0
+    if abs(1.0 / env.dt - ENV_HZ) > 1e-6:
+        warnings.warn(f"{task}: env control rate is {1.0 / env.dt} Hz, not {ENV_HZ}")
+    return env
+
+
+def reset(env, mt1, placement: int):
+    """Resets `env` to MT1 placement `placement` (object/goal positions); returns the state obs."""
+    env.set_task(mt1.train_tasks[placement % len(mt1.train_tasks)])
+    obs, _ = env.reset()
+    return obs
+
+
+def step(env, a4, repeat: int = ACTION_REPEAT):
+    """Applies the 4-D action `a4` for `repeat` env steps. Returns (obs, reward of the last env step,
+    success seen at any of them, truncated, env steps taken)."""
+    success, n = False, 0
+    obs, reward, trunc = None, 0.0, False
+    for _ in range(repeat):
+        obs, reward, _term, trunc, info = env.step(np.asarray(a4, np.float32))
+        n += 1
+        success = success or bool(info["success"])
+        if trunc:
+            break
+    return obs, float(reward), success, trunc, n
+
+
+def render(env) -> np.ndarray:
+    """The current camera frame, uint8 [H, W, 3], upright."""
+    img = env.render()
+    if ROTATE_180:
+        img = img[::-1, ::-1]
+    return np.ascontiguousarray(img)
+
+
+def proprio(obs) -> np.ndarray:
+    """Proprioceptive state stored with each step: hand xyz and gripper opening (obs[0:4])."""
+    return np.asarray(obs[:4], np.float32)
+
+
+def quiet_policy_warnings():
+    # Meta-World's policies warn on every `move(p=...)` with gains that saturate the [-1, 1] clip.
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")

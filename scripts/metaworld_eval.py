@@ -1,0 +1,202 @@
+"""Closed-loop Meta-World evaluation of a `videovla serve` policy (or of the scripted expert).
+
+Same tasks, camera, resolution, control rate and instructions as scripts/metaworld_demos.py
+(shared through scripts/metaworld_common.py); placements come from Meta-World's MT1 task list with
+seed EVAL_SEED (1000), not the demo seed, so no evaluated episode starts like a training one.
+
+    videovla serve --checkpoint RUN_DIR/step-N --unnorm-key metaworld_demo --port 8765 &
+    /work/venv/metaworld/bin/python scripts/metaworld_eval.py --port 8765 --episodes 10 --out eval/
+
+    /work/venv/metaworld/bin/python scripts/metaworld_eval.py --policy expert --out eval-expert/
+
+Loop per episode: render the camera frame, send it with the task instruction (openpi websocket via
+the unmodified openpi-client, or `--protocol http` for POST /act), receive the unnormalised K x 7
+chunk, execute its first `--execute-first` actions (each mapped back to Meta-World's 4-D action,
+gripper effort = 1 - 2 * gripper, and applied for ACTION_REPEAT env steps as in the demos), then
+re-plan. An episode succeeds when Meta-World's `info["success"]` is set within `--max-steps`
+policy steps. `--policy expert` queries Meta-World's scripted policy every step (closed loop, no
+chunking) through the same 7-D round trip: the ceiling. Prints the success table, writes
+OUT/results.json and one mp4 per episode (`--videos-per-task`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import io
+import json
+import pathlib
+import sys
+import time
+import urllib.request
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import metaworld_common as C  # noqa: E402
+
+
+class ServerPolicy:
+    """A `videovla serve` client; `chunk(image, instruction, seed)` -> float32 [K, 7]."""
+
+    def __init__(self, args):
+        self.args = args
+        self.metadata = {}
+        if args.protocol == "ws":
+            from openpi_client import websocket_client_policy
+
+            self.client = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port)
+            self.metadata = self.client.get_server_metadata()
+        else:
+            self.url = f"http://{args.host}:{args.port}/act"
+        self.latencies_ms: list[float] = []
+
+    def chunk(self, image: np.ndarray, instruction: str, seed: int) -> np.ndarray:
+        t0 = time.perf_counter()
+        if self.args.protocol == "ws":
+            obs = {"observation/image": image, "prompt": instruction, "seed": seed}
+            if self.args.unnorm_key:
+                obs["unnorm_key"] = self.args.unnorm_key
+            reply = self.client.infer(obs)
+            actions = np.asarray(reply["actions"], np.float32)
+        else:
+            from PIL import Image
+
+            buf = io.BytesIO()
+            Image.fromarray(image).save(buf, format="PNG")
+            body = {"image": base64.b64encode(buf.getvalue()).decode(), "instruction": instruction, "seed": seed}
+            if self.args.unnorm_key:
+                body["unnorm_key"] = self.args.unnorm_key
+            req = urllib.request.Request(self.url, data=json.dumps(body).encode(),
+                                         headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(req, timeout=600) as r:
+                actions = np.asarray(json.loads(r.read())["actions"], np.float32)
+        self.latencies_ms.append((time.perf_counter() - t0) * 1e3)
+        if actions.ndim != 2 or actions.shape[1] != C.ACTION_DIM:
+            raise RuntimeError(f"server returned actions of shape {actions.shape}, expected [K, {C.ACTION_DIM}]")
+        return actions
+
+
+def run_episode(env, mt1, task, placement, policy, args, ep_seed):
+    """Returns (success, success_step, steps, frames, executed 7-D actions, instruction)."""
+    obs = C.reset(env, mt1, placement)
+    instr = C.instruction(task, args.instruction_index if args.instruction_index >= 0 else placement)
+    frames, executed = [], []
+    expert = C.expert(task) if policy is None else None
+    queue: list[np.ndarray] = []
+    requests = 0
+    for t in range(args.max_steps):
+        frame = C.render(env)
+        frames.append(frame)
+        if expert is not None:
+            a7 = C.mw_to_vla(np.clip(expert.get_action(obs), -1.0, 1.0))
+        else:
+            if not queue:
+                chunk = policy.chunk(frame, instr, ep_seed + requests)
+                requests += 1
+                queue = list(chunk[: args.execute_first])
+            a7 = queue.pop(0)
+        executed.append(np.asarray(a7, np.float32))
+        obs, _reward, success, trunc, _ = C.step(env, C.vla_to_mw(a7))
+        if success:
+            frames.append(C.render(env))
+            return True, t, t + 1, frames, executed, instr
+        if trunc:
+            break
+    frames.append(C.render(env))
+    return False, -1, len(executed), frames, executed, instr
+
+
+def save_mp4(path: pathlib.Path, frames, fps: float, scale: int):
+    import imageio.v2 as imageio
+
+    if scale > 1:
+        frames = [np.repeat(np.repeat(f, scale, 0), scale, 1) for f in frames]
+    # macro_block_size=1 keeps odd sizes as they are; yuv420p for players/browsers.
+    with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=1,
+                            pixelformat="yuv420p") as w:
+        for f in frames:
+            w.append_data(f)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", choices=["server", "expert"], default="server",
+                    help="`server`: a running videovla serve; `expert`: Meta-World's scripted policy (ceiling)")
+    ap.add_argument("--protocol", choices=["ws", "http"], default="ws", help="openpi websocket or POST /act")
+    ap.add_argument("--host", default="127.0.0.1", help="server host")
+    ap.add_argument("--port", type=int, default=8000, help="server port")
+    ap.add_argument("--unnorm-key", default=None, help="dataset key of the norm stats (default: the server's)")
+    ap.add_argument("--tasks", nargs="+", default=C.DEFAULT_TASKS, help="Meta-World v3 tasks")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per task")
+    ap.add_argument("--execute-first", type=int, default=3, help="actions executed from each chunk before re-planning")
+    ap.add_argument("--max-steps", type=int, default=100,
+                    help=f"policy steps per episode (each = {C.ACTION_REPEAT} env steps)")
+    ap.add_argument("--instruction-index", type=int, default=0,
+                    help="which phrasing of each task's instruction (-1: cycle with the episode)")
+    ap.add_argument("--size", type=int, default=C.IMAGE_SIZE, help="camera frame size (as the demos)")
+    ap.add_argument("--seed", type=int, default=0, help="base of the per-request sampling seeds")
+    ap.add_argument("--out", default="metaworld_eval", help="output folder (results.json, videos/)")
+    ap.add_argument("--videos-per-task", type=int, default=10, help="episodes per task saved as mp4")
+    ap.add_argument("--video-scale", type=int, default=2, help="integer upscaling of the saved videos")
+    ap.add_argument("--video-fps", type=float, default=C.CONTROL_HZ / 2,
+                    help="frame rate of the saved videos (default: half the 40 Hz control rate, half speed)")
+    args = ap.parse_args()
+    if args.execute_first < 1:
+        ap.error("--execute-first must be >= 1")
+
+    C.quiet_policy_warnings()
+    out = pathlib.Path(args.out)
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    policy = ServerPolicy(args) if args.policy == "server" else None
+    results = {"policy": args.policy, "tasks": {}, "execute_first": args.execute_first,
+               "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, "camera": C.CAMERA,
+               "image_size": args.size, "eval_seed": C.EVAL_SEED,
+               "server_metadata": {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                                   for k, v in (policy.metadata if policy else {}).items()}}
+    t_all = time.time()
+    for task in args.tasks:
+        mt1 = C.benchmark(task, C.EVAL_SEED)
+        env = C.make_env(task, mt1, size=args.size)
+        eps = []
+        t0 = time.time()
+        for e in range(args.episodes):
+            ok, sstep, steps, frames, acts, instr = run_episode(
+                env, mt1, task, e, policy, args, ep_seed=args.seed * 1_000_003 + e * 1000)
+            eps.append({"placement": e, "success": ok, "success_step": sstep, "steps": steps, "instruction": instr,
+                        "mean_abs_action": np.abs(np.stack(acts)).mean(0).round(4).tolist()})
+            if e < args.videos_per_task:
+                save_mp4(out / "videos" / f"{task}_ep{e:02d}_{'success' if ok else 'fail'}.mp4", frames,
+                         args.video_fps, args.video_scale)
+            print(f"  {task} ep {e}: {'success' if ok else 'fail'} after {steps} steps", flush=True)
+        env.close()
+        n_ok = sum(x["success"] for x in eps)
+        results["tasks"][task] = {"episodes": len(eps), "successes": n_ok, "success_rate": n_ok / len(eps),
+                                  "seconds": round(time.time() - t0, 1), "episode_results": eps}
+    if policy is not None and policy.latencies_ms:
+        lat = np.asarray(policy.latencies_ms)
+        results["requests"] = int(lat.size)
+        results["latency_ms"] = {"median": float(np.median(lat)), "p90": float(np.percentile(lat, 90))}
+    results["seconds"] = round(time.time() - t_all, 1)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+
+    print(f"\npolicy: {args.policy}" + (f" ({args.protocol}://{args.host}:{args.port})" if policy else "")
+          + f", execute first {args.execute_first}, max {args.max_steps} steps x {C.ACTION_REPEAT} env steps")
+    print(f"{'task':26s} {'success':>10s} {'rate':>6s} {'mean steps (succ.)':>19s}")
+    tot_ok = tot = 0
+    for task, r in results["tasks"].items():
+        succ_steps = [x["steps"] for x in r["episode_results"] if x["success"]]
+        ms = f"{np.mean(succ_steps):.1f}" if succ_steps else "-"
+        print(f"{task:26s} {r['successes']:>4d} / {r['episodes']:<3d} {r['success_rate']:>6.0%} {ms:>19s}")
+        tot_ok += r["successes"]
+        tot += r["episodes"]
+    print(f"{'all':26s} {tot_ok:>4d} / {tot:<3d} {tot_ok / max(tot, 1):>6.0%}")
+    if "latency_ms" in results:
+        print(f"requests: {results['requests']}, latency median {results['latency_ms']['median']:.0f} ms, "
+              f"p90 {results['latency_ms']['p90']:.0f} ms")
+    print(f"results: {out / 'results.json'}, videos: {out / 'videos'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""Unit tests of the Meta-World <-> videovla action mapping and task table (numpy only: no MuJoCo,
+no Meta-World import, so any python with numpy runs them; not part of the Rust suite).
+
+    /work/venv/metaworld/bin/python -m unittest scripts/test_metaworld_common.py
+"""
+
+import pathlib
+import sys
+import unittest
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import metaworld_common as C  # noqa: E402
+
+
+class ActionMapping(unittest.TestCase):
+    def test_gripper_convention(self):
+        # Meta-World grab effort +1 closes, -1 opens; videovla gripper 1 = open, 0 = closed.
+        self.assertEqual(C.mw_to_vla([0, 0, 0, -1.0])[6], 1.0)
+        self.assertEqual(C.mw_to_vla([0, 0, 0, 1.0])[6], 0.0)
+        self.assertAlmostEqual(float(C.mw_to_vla([0, 0, 0, 0.6])[6]), 0.2, places=6)
+        self.assertEqual(C.vla_to_mw([0, 0, 0, 0, 0, 0, 1.0])[3], -1.0)
+        self.assertEqual(C.vla_to_mw([0, 0, 0, 0, 0, 0, 0.0])[3], 1.0)
+
+    def test_layout_and_round_trip(self):
+        rng = np.random.default_rng(0)
+        for _ in range(100):
+            a4 = rng.uniform(-1, 1, 4).astype(np.float32)
+            a7 = C.mw_to_vla(a4)
+            self.assertEqual(a7.shape, (7,))
+            self.assertEqual(a7.dtype, np.float32)
+            np.testing.assert_array_equal(a7[3:6], 0.0)  # rotation dims unused
+            np.testing.assert_allclose(a7[:3], a4[:3])
+            np.testing.assert_allclose(C.vla_to_mw(a7), a4, atol=1e-6)
+
+    def test_clipping(self):
+        # The experts' P-controllers exceed [-1, 1]; the stored action is what the env executes.
+        np.testing.assert_array_equal(C.mw_to_vla([3.0, -2.0, 0.5, 2.0])[[0, 1, 2, 6]], [1.0, -1.0, 0.5, 0.0])
+        # A policy's out-of-range gripper or motion is clipped on the way back.
+        np.testing.assert_array_equal(C.vla_to_mw([2, -2, 0, 9, 9, 9, -0.5]), [1, -1, 0, 1])
+        with self.assertRaises(ValueError):
+            C.vla_to_mw([0, 0, 0, 0])
+
+
+class Tasks(unittest.TestCase):
+    def test_instructions(self):
+        self.assertGreaterEqual(len(C.TASKS), 3)
+        for task, (policy, phrasings) in C.TASKS.items():
+            self.assertTrue(task.endswith("-v3"), task)
+            self.assertTrue(policy.startswith("Sawyer") and policy.endswith("V3Policy"), policy)
+            self.assertGreaterEqual(len(phrasings), 2)
+            self.assertEqual(C.instruction(task, 0), phrasings[0])
+            self.assertEqual(C.instruction(task, len(phrasings)), phrasings[0])
+        self.assertNotEqual(C.DEMO_SEED, C.EVAL_SEED)
+        self.assertLessEqual(C.IMAGE_SIZE, 128)
+
+
+if __name__ == "__main__":
+    unittest.main()

@@ -1,0 +1,271 @@
+//! `videovla bench train`: samples/s and peak RSS of one training step of the DiT — the
+//! released objective's noising (`TrainingObjective`), forward, loss, backward and an AdamW step
+//! over every parameter — at a config's sizes (default `configs/bench-medium.json`), with random
+//! weights. `scripts/bench_torch.py train` times the same step of the released engine
+//! (`SATVideoDiffusionEngine_withact.forward` + `loss.backward()` + `torch.optim.AdamW`), and
+//! `scripts/bench_torch.py compare-train` alternates the two.
+
+use super::GlobalOpts;
+use anyhow::{Context, Result};
+use candle_core::{DType, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use clap::Args;
+use std::time::Instant;
+use videovla::config::Config;
+use videovla::diffusion::{NoiseSource, Prediction, TrainingObjective};
+use videovla::models::transformer::{expected_shapes, DitInputs, Transformer};
+use videovla::train::optim::{AdamW, AdamWParams};
+
+/// The paper's optimiser settings (lr 1e-5, weight decay 1e-4; torch's default betas/eps).
+const LR: f64 = 1e-5;
+const WEIGHT_DECAY: f64 = 1e-4;
+const ADAM_BETAS: (f64, f64) = (0.9, 0.999);
+const ADAM_EPS: f64 = 1e-8;
+/// The robot id the released script passes.
+const ROBOT_ID: u32 = videovla::pipeline::RELEASED_ROBOT_ID;
+
+#[derive(Args, Debug)]
+pub struct TrainBenchArgs {
+    /// Config (preset or JSON file) that defines the benchmarked DiT.
+    #[arg(long, default_value = "configs/bench-medium.json")]
+    pub config: String,
+    /// Override a config field (repeatable), e.g. `--set model.num_layers=4`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Samples per training step.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Timed training steps (after `--warmup` untimed ones).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Untimed training steps before the timed ones.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Worker threads (sets RAYON_NUM_THREADS before any work starts).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Seed of the weights, inputs and noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON line instead of the human summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// A field of /proc/self/status in MiB (Linux; NaN elsewhere).
+fn status_mib(field: &str) -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/status") else {
+        return f64::NAN;
+    };
+    s.lines()
+        .find(|l| l.starts_with(field))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// User + system CPU seconds of this process so far (Linux, 100 Hz clock ticks; NaN elsewhere).
+fn cpu_seconds() -> f64 {
+    const TICKS_PER_S: f64 = 100.0;
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // utime and stime are fields 14 and 15, i.e. 12 and 13 after the `(comm)` field.
+    let rest = s.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .map(|v| v.parse().unwrap_or(f64::NAN))
+        .collect();
+    f.iter().sum::<f64>() / TICKS_PER_S
+}
+
+pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
+    if let Some(n) = a.threads {
+        // Read by rayon's global pool and candle's gemm on first use; nothing has run yet.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    anyhow::ensure!(
+        a.repeats >= 1 && a.batch >= 1,
+        "--repeats and --batch must be >= 1"
+    );
+    let rt = g.runtime()?;
+    let cfg = Config::load(&a.config, &a.set).with_context(|| format!("config {}", a.config))?;
+    let m = &cfg.model;
+    anyhow::ensure!(
+        m.has_actions(),
+        "bench train needs a model with action tokens"
+    );
+    let dev = &rt.device;
+
+    // f32 master weights as trainable vars (the trainer's full fine-tune).
+    let t_load = Instant::now();
+    let vm = VarMap::new();
+    {
+        let mut data = vm.data().lock().expect("fresh VarMap");
+        for (name, shape) in expected_shapes(m) {
+            let t = videovla::train::params::fresh_tensor(&name, &shape, a.seed, dev)?;
+            data.insert(name, Var::from_tensor(&t)?);
+        }
+    }
+    let model = Transformer::new(m, VarBuilder::from_varmap(&vm, rt.dtype, dev))?;
+    let mut vars: Vec<(String, Var)> = vm
+        .data()
+        .lock()
+        .expect("VarMap")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    vars.sort_by(|x, y| x.0.cmp(&y.0));
+    let n_params: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
+    let mut opt = AdamW::new(
+        vars,
+        AdamWParams {
+            beta1: ADAM_BETAS.0,
+            beta2: ADAM_BETAS.1,
+            eps: ADAM_EPS,
+            weight_decay: WEIGHT_DECAY,
+        },
+    )?;
+    let load_s = t_load.elapsed().as_secs_f64();
+
+    // One fixed batch: clean latents, the image condition (frame 0 + zeros), text, actions.
+    let b = a.batch;
+    let f = m.latent_frames();
+    let (c, h, w) = (m.out_channels, m.sample_height, m.sample_width);
+    let mut src = NoiseSource::seeded(a.seed);
+    let f32dev = |shape: &[usize], src: &mut NoiseSource| -> Result<Tensor> {
+        Ok(src.draw(
+            shape,
+            videovla::diffusion::Quantize::None,
+            dev,
+            "bench input",
+        )?)
+    };
+    let x0 = f32dev(&[b, f, c, h, w], &mut src)?;
+    let first = f32dev(&[b, 1, c, h, w], &mut src)?;
+    let concat = Tensor::cat(
+        &[
+            &first,
+            &Tensor::zeros((b, f - 1, c, h, w), DType::F32, dev)?,
+        ],
+        1,
+    )?;
+    let text = f32dev(&[b, m.max_text_seq_length, m.text_embed_dim], &mut src)?;
+    let actions = f32dev(&[b, m.num_action_tokens, m.action_dim], &mut src)?;
+    let ids = Tensor::new(vec![ROBOT_ID; b].as_slice(), dev)?;
+    let obj = TrainingObjective::from_config(&cfg.diffusion)?;
+
+    // Returns (loss, [forward + loss, backward, optimizer] seconds).
+    let mut step = |src: &mut NoiseSource| -> Result<(f64, [f64; 3])> {
+        let t0 = Instant::now();
+        let nb = obj.noise(&x0, &actions, src)?;
+        let t: Vec<f32> = nb.video_timesteps.iter().map(|&t| t as f32).collect();
+        let t = Tensor::new(t.as_slice(), dev)?;
+        let mut inp = DitInputs::new(&nb.video, &text, &t);
+        inp.image_latents = Some(&concat);
+        inp.actions = Some(&nb.actions);
+        inp.robot_ids = Some(&ids);
+        let out = model.forward(&inp)?;
+        let pred = Prediction {
+            video: out.video.to_dtype(DType::F32)?,
+            actions: out
+                .action
+                .context("model has no action head")?
+                .to_dtype(DType::F32)?,
+        };
+        let loss = obj.loss(&nb, &pred, &x0, &actions)?;
+        let value = loss.total.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let t1 = Instant::now();
+        let grads = loss.total.backward()?;
+        let t2 = Instant::now();
+        let gs: Vec<Tensor> = opt
+            .vars()
+            .iter()
+            .map(|(n, v)| {
+                grads
+                    .get(v.as_tensor())
+                    .cloned()
+                    .with_context(|| format!("no gradient for `{n}`"))
+            })
+            .collect::<Result<_>>()?;
+        opt.step(&gs, LR)?;
+        let t3 = Instant::now();
+        Ok((
+            value,
+            [
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                (t3 - t2).as_secs_f64(),
+            ],
+        ))
+    };
+
+    let _ = std::fs::write("/proc/self/clear_refs", "5"); // reset VmHWM for this case
+    let rss_before = status_mib("VmRSS:");
+    for _ in 0..a.warmup {
+        step(&mut src)?;
+    }
+    let mut times = Vec::with_capacity(a.repeats);
+    let mut cpu = Vec::with_capacity(a.repeats);
+    let mut losses = Vec::with_capacity(a.repeats);
+    let mut phases = Vec::with_capacity(a.repeats);
+    for _ in 0..a.repeats {
+        let c0 = cpu_seconds();
+        let t0 = Instant::now();
+        let (l, ph) = step(&mut src)?;
+        losses.push(l);
+        phases.push(ph);
+        times.push(t0.elapsed().as_secs_f64());
+        cpu.push(cpu_seconds() - c0);
+    }
+    let peak = status_mib("VmHWM:");
+    let med = median(times.clone());
+    let tokens = m.max_text_seq_length + m.num_video_tokens() + m.num_action_tokens;
+    if a.json {
+        let line = serde_json::json!({
+            "impl": "candle",
+            "case": format!("train_b{b}"),
+            "batch": b,
+            "tokens": tokens,
+            "params": n_params,
+            "threads": candle_core::utils::get_num_threads(),
+            "device": rt.spec.to_string(),
+            "dtype": videovla::device::dtype_name(rt.dtype),
+            "times_s": times,
+            "median_s": med,
+            "samples_per_s": b as f64 / med,
+            "cpu_s": cpu,
+            "losses": losses,
+            "forward_s": phases.iter().map(|p| p[0]).collect::<Vec<_>>(),
+            "backward_s": phases.iter().map(|p| p[1]).collect::<Vec<_>>(),
+            "optimizer_s": phases.iter().map(|p| p[2]).collect::<Vec<_>>(),
+            "load_s": load_s,
+            "rss_before_mib": rss_before,
+            "peak_rss_mib": peak,
+        });
+        // The bench's result is its stdout (one JSON line).
+        println!("{line}");
+    } else {
+        println!(
+            "train step ({} params, batch {b}, {tokens} tokens): median {med:.2} s = {:.3} samples/s \
+             (times {times:.2?}, cpu {cpu:.1?} s; forward/backward/AdamW {phases:.2?} s), peak RSS {peak:.0} MiB",
+            n_params,
+            b as f64 / med
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,96 @@
+//! `videovla train --config RECIPE [--set k=v ...] [--run-dir DIR] [--resume RUN_DIR]`.
+
+use super::GlobalOpts;
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+use videovla::train::{train, TrainConfig, TrainOptions};
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Training recipe: a built-in name (demo, oxe-pretrain, finetune) or a JSON file.
+    #[arg(long, short = 'c', required_unless_present = "resume")]
+    pub config: Option<String>,
+    /// Override a recipe field, e.g. `--set max_steps=200` or
+    /// `--set config.model.attention=causal` (repeatable; value parsed as JSON). On --resume
+    /// the overrides apply to the saved recipe (changing more than max_steps breaks bit-exact
+    /// continuation).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Run directory for checkpoints (step-N/, latest), metrics.jsonl and loss.png
+    /// (default: runs/<recipe name>).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in this directory from its `latest` checkpoint, bit for bit.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "run_dir")]
+    pub resume: Option<PathBuf>,
+    /// Print the resolved recipe as JSON and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
+    let rt = g.runtime()?;
+    let (recipe, run_dir, resume) = match &a.resume {
+        Some(dir) => {
+            let latest = videovla::train::checkpoint::latest(dir)?
+                .with_context(|| format!("--resume {}: no `latest` checkpoint", dir.display()))?;
+            let st = videovla::train::checkpoint::read_state(&latest)?;
+            (st.recipe, dir.clone(), true)
+        }
+        None => {
+            let name = a.config.as_deref().expect("clap: required");
+            let r = TrainConfig::load(name, &a.set)
+                .with_context(|| format!("loading recipe `{name}`"))?;
+            let dir = a.run_dir.clone().unwrap_or_else(|| {
+                PathBuf::from("runs").join(r.name.clone().unwrap_or_else(|| "run".into()))
+            });
+            (r, dir, false)
+        }
+    };
+    if a.print_config {
+        println!("{}", recipe.to_json_pretty());
+        return Ok(());
+    }
+    let overrides = if resume { a.set.clone() } else { vec![] };
+    let t0 = std::time::Instant::now();
+    let s = train(
+        recipe,
+        &overrides,
+        &TrainOptions {
+            run_dir: run_dir.clone(),
+            resume,
+            device: rt.device.clone(),
+            progress: !g.quiet,
+        },
+    )
+    .with_context(|| format!("training into {}", run_dir.display()))?;
+    println!(
+        "trained {} steps in {:.1} s ({} trainable / {} frozen DiT parameters, {} non-finite steps skipped)",
+        s.steps,
+        t0.elapsed().as_secs_f64(),
+        s.trainable_params,
+        s.frozen_params,
+        s.skipped_nonfinite
+    );
+    if let Some(l) = s.last_loss {
+        println!("last train loss {l:.5}");
+    }
+    if let Some(v) = &s.last_val {
+        println!(
+            "validation at step {}: loss {:.5} (video {:.5}, action {:.5})",
+            v.step, v.val_loss, v.val_video_loss, v.val_action_loss
+        );
+        if let (Some(m), Some(b)) = (v.open_loop_mse, v.mean_action_mse) {
+            println!(
+                "open-loop action MSE (unnormalised, {} held-out windows): {m:.6} vs mean-action baseline {b:.6} ({:.1}% of the baseline)",
+                v.windows,
+                100.0 * m / b.max(1e-12)
+            );
+        }
+    }
+    println!("checkpoint: {}", s.checkpoint.display());
+    println!("metrics: {}", run_dir.join("metrics.jsonl").display());
+    println!("plot: {}", run_dir.join("loss.png").display());
+    Ok(())
+}

@@ -1,0 +1,331 @@
+//! `videovla merge-lora`: folds trained LoRA adapters into the base weights,
+//! W' = W + (alpha / r)·B·A (PEFT `LoraLayer.merge` / `get_delta_weight`), and writes a plain
+//! checkpoint (no `lora_A`/`lora_B` tensors, `model.lora` removed from the config) atomically:
+//! everything goes to a temporary directory next to the output, is fsynced, then renamed.
+
+use crate::models::transformer::lora::{is_lora_key, merge_into};
+use crate::models::transformer::TransformerConfig;
+use crate::pipeline::bundle::{CONFIG_FILE, NORM_STATS_FILE};
+use crate::{Error, Result};
+use candle_core::{Device, Tensor};
+use serde_json::Value;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Weights file of the merged checkpoint.
+pub const MERGED_MODEL_FILE: &str = "model.safetensors";
+/// Config keys holding component locations that may be relative to the checkpoint directory.
+const SOURCE_KEYS: &[(&str, &str)] =
+    &[("vae", "source"), ("text", "source"), ("text", "tokenizer")];
+
+/// What [`merge_lora_checkpoint`] did.
+#[derive(Debug, Clone)]
+pub struct MergeSummary {
+    /// The checkpoint directory read (after following a run directory's `latest`).
+    pub source: PathBuf,
+    pub output: PathBuf,
+    /// Adapted modules merged.
+    pub modules: usize,
+    pub rank: usize,
+    pub alpha: f64,
+    /// Tensors written.
+    pub tensors: usize,
+}
+
+/// Merges the adapters of a state dict in place; returns the config without `lora`.
+pub fn merge_state_dict(
+    cfg: &TransformerConfig,
+    tensors: &mut HashMap<String, Tensor>,
+) -> Result<(TransformerConfig, usize)> {
+    let n = merge_into(cfg, tensors)?;
+    let stray: Vec<&String> = tensors.keys().filter(|k| is_lora_key(k)).collect();
+    if !stray.is_empty() {
+        return Err(Error::msg(format!(
+            "merge LoRA: adapter tensors outside the configured targets: {stray:?}"
+        )));
+    }
+    let mut out = cfg.clone();
+    out.lora = None;
+    Ok((out, n))
+}
+
+/// A run directory (`latest` -> `step-N`) resolves to its latest step; anything else is used as is.
+fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+    if path.join(CONFIG_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    match crate::train::checkpoint::latest(path)? {
+        Some(p) if p.join(CONFIG_FILE).is_file() => Ok(p),
+        _ => Err(Error::checkpoint(
+            path,
+            format!("not a videovla checkpoint directory (no {CONFIG_FILE}, no `latest` step)"),
+        )),
+    }
+}
+
+/// The transformer part of a checkpoint's config.json: `model` of a videovla config, or the
+/// whole document for a bare transformer config.
+fn model_section(doc: &mut Value) -> &mut Value {
+    if doc.get("model").is_some_and(Value::is_object) && doc.get("_class_name").is_none() {
+        doc.get_mut("model").expect("checked")
+    } else {
+        doc
+    }
+}
+
+fn fsync(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| Error::io(path, e))
+}
+
+/// Reads `src` (a checkpoint directory with `config.json` carrying `model.lora`, or a run
+/// directory), merges, and writes `dst` (must not exist unless `overwrite`): `config.json`
+/// without `lora` (relative component paths made absolute when they exist next to the source),
+/// `model.safetensors` in the source dtypes, and `norm_stats.json` when present.
+pub fn merge_lora_checkpoint(src: &Path, dst: &Path, overwrite: bool) -> Result<MergeSummary> {
+    let src = resolve_checkpoint(src)?;
+    let cfg_path = src.join(CONFIG_FILE);
+    let mut doc: Value = crate::error::read_json(&cfg_path)?;
+    let cfg: TransformerConfig = serde_json::from_value(model_section(&mut doc).clone())
+        .map_err(|e| Error::checkpoint(&cfg_path, format!("not a transformer config: {e}")))?;
+    cfg.validate("model.")?;
+    let lora = cfg.lora.clone().ok_or_else(|| {
+        Error::checkpoint(
+            &cfg_path,
+            "the config has no `model.lora` section: nothing to merge",
+        )
+    })?;
+    let mut tensors = HashMap::new();
+    for f in crate::checkpoint::weight_files(&src)? {
+        tensors.extend(candle_core::safetensors::load(&f, &Device::Cpu)?);
+    }
+    let (_, modules) =
+        merge_state_dict(&cfg, &mut tensors).map_err(|e| Error::checkpoint(&src, e.to_string()))?;
+    // Drop `lora` from the document itself so every other field (and section) stays as written.
+    if let Some(m) = model_section(&mut doc).as_object_mut() {
+        m.remove("lora");
+    }
+    for (sec, key) in SOURCE_KEYS {
+        if let Some(Value::String(s)) = doc.get(*sec).and_then(|v| v.get(*key)) {
+            let p = Path::new(s);
+            if p.is_relative() && src.join(p).exists() {
+                let abs =
+                    std::fs::canonicalize(src.join(p)).map_err(|e| Error::io(src.join(p), e))?;
+                doc[*sec][*key] = Value::from(abs.to_string_lossy().into_owned());
+            }
+        }
+    }
+
+    if dst.exists() {
+        if !overwrite {
+            return Err(Error::checkpoint(
+                dst,
+                "output exists (pass --force to replace it)",
+            ));
+        }
+        std::fs::remove_dir_all(dst).map_err(|e| Error::io(dst, e))?;
+    }
+    let parent = match dst.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
+    let name = dst
+        .file_name()
+        .ok_or_else(|| Error::checkpoint(dst, "output must name a directory"))?;
+    let tmp = parent.join(format!(
+        ".tmp-merge-{}-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let write = || -> Result<()> {
+        let model = tmp.join(MERGED_MODEL_FILE);
+        candle_core::safetensors::save(&tensors, &model)?;
+        fsync(&model)?;
+        let c = tmp.join(CONFIG_FILE);
+        let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::msg(e.to_string()))?;
+        std::fs::write(&c, text + "\n").map_err(|e| Error::io(&c, e))?;
+        fsync(&c)?;
+        let ns = src.join(NORM_STATS_FILE);
+        if ns.is_file() {
+            let d = tmp.join(NORM_STATS_FILE);
+            std::fs::copy(&ns, &d).map_err(|e| Error::io(&d, e))?;
+            fsync(&d)?;
+        }
+        fsync(&tmp)?;
+        std::fs::rename(&tmp, dst).map_err(|e| Error::io(dst, e))?;
+        fsync(&parent)
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    Ok(MergeSummary {
+        source: src,
+        output: dst.to_path_buf(),
+        modules,
+        rank: lora.rank,
+        alpha: lora.alpha,
+        tensors: tensors.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::transformer::{expected_shapes, DitInputs, LoraConfig, Transformer};
+    use candle_core::DType;
+    use candle_nn::VarBuilder;
+
+    fn cfg() -> TransformerConfig {
+        TransformerConfig {
+            num_attention_heads: 2,
+            attention_head_dim: 16,
+            in_channels: 8,
+            out_channels: 4,
+            time_embed_dim: 16,
+            text_embed_dim: 12,
+            num_layers: 2,
+            sample_width: 8,
+            sample_height: 8,
+            sample_frames: 9,
+            max_text_seq_length: 5,
+            use_rotary_positional_embeddings: true,
+            use_learned_positional_embeddings: true,
+            num_action_tokens: 6,
+            rope_grid: crate::models::transformer::RopeGrid::Integer,
+            lora: Some(LoraConfig {
+                rank: 3,
+                alpha: 5.0,
+                targets: ["to_q", "to_k", "to_v", "to_out", "ff"]
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect(),
+                dropout: 0.0,
+            }),
+            ..Default::default()
+        }
+    }
+
+    fn random(cfg: &TransformerConfig) -> HashMap<String, Tensor> {
+        expected_shapes(cfg)
+            .into_iter()
+            .map(|(k, s)| {
+                let t = Tensor::randn(0f32, 0.3, s.as_slice(), &Device::Cpu).unwrap();
+                (k, t)
+            })
+            .collect()
+    }
+
+    fn run(cfg: &TransformerConfig, t: &HashMap<String, Tensor>) -> (Tensor, Tensor) {
+        let vb = VarBuilder::from_tensors(t.clone(), DType::F32, &Device::Cpu);
+        let m = Transformer::new(cfg, vb).unwrap();
+        let d = Device::Cpu;
+        let mk = |s: &[usize], seed: f32| {
+            let n: usize = s.iter().product();
+            let v: Vec<f32> = (0..n).map(|i| ((i as f32 + seed) * 0.37).sin()).collect();
+            Tensor::from_vec(v, s, &d).unwrap()
+        };
+        let x = mk(&[2, 3, 4, 8, 8], 1.0);
+        let img = mk(&[2, 3, 4, 8, 8], 2.0);
+        let txt = mk(&[2, 5, 12], 3.0);
+        let a = mk(&[2, 6, 7], 4.0);
+        let ts = Tensor::new(&[999f32, 10.0], &d).unwrap();
+        let ids = Tensor::new(&[7u32, 1], &d).unwrap();
+        let mut inp = DitInputs::new(&x, &txt, &ts);
+        inp.image_latents = Some(&img);
+        inp.actions = Some(&a);
+        inp.robot_ids = Some(&ids);
+        let o = m.forward(&inp).unwrap();
+        (o.video, o.action.unwrap())
+    }
+
+    fn rel(a: &Tensor, b: &Tensor) -> f64 {
+        let d = (a - b)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        let n = b
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        (d / n).sqrt()
+    }
+
+    #[test]
+    fn merged_model_equals_lora_model_and_differs_from_base() {
+        let cfg = cfg();
+        let t = random(&cfg);
+        let (v_lora, a_lora) = run(&cfg, &t);
+        let mut merged = t.clone();
+        let (plain, n) = merge_state_dict(&cfg, &mut merged).unwrap();
+        assert_eq!(n, 2 * 6);
+        assert!(plain.lora.is_none());
+        assert!(!merged.keys().any(|k| is_lora_key(k)));
+        assert_eq!(
+            merged
+                .keys()
+                .cloned()
+                .collect::<std::collections::BTreeSet<_>>(),
+            expected_shapes(&plain).into_keys().collect()
+        );
+        let (v_m, a_m) = run(&plain, &merged);
+        let (rv, ra) = (rel(&v_m, &v_lora), rel(&a_m, &a_lora));
+        assert!(
+            rv < 1e-6 && ra < 1e-6,
+            "merged vs LoRA: video {rv:e}, action {ra:e}"
+        );
+        // The base weights alone give something else (B != 0).
+        let base: HashMap<String, Tensor> =
+            t.into_iter().filter(|(k, _)| !is_lora_key(k)).collect();
+        let (v_b, a_b) = run(&plain, &base);
+        assert!(rel(&v_b, &v_lora) > 1e-3 && rel(&a_b, &a_lora) > 1e-3);
+    }
+
+    #[test]
+    fn merge_checkpoint_writes_plain_config_and_weights() {
+        let dir = tempfile::tempdir().unwrap();
+        let src = dir.path().join("ckpt");
+        std::fs::create_dir_all(&src).unwrap();
+        let cfg = cfg();
+        let t = random(&cfg);
+        candle_core::safetensors::save(&t, src.join("model.safetensors")).unwrap();
+        let doc = serde_json::json!({"model": serde_json::to_value(&cfg).unwrap(), "vae": {"source": "vae"}});
+        std::fs::create_dir_all(src.join("vae")).unwrap();
+        std::fs::write(src.join(CONFIG_FILE), doc.to_string()).unwrap();
+        std::fs::write(src.join(NORM_STATS_FILE), "{}").unwrap();
+        let dst = dir.path().join("out").join("merged");
+        let s = merge_lora_checkpoint(&src, &dst, false).unwrap();
+        assert_eq!((s.modules, s.rank), (12, 3));
+        let out: Value = crate::error::read_json(&dst.join(CONFIG_FILE)).unwrap();
+        assert!(out["model"].get("lora").is_none());
+        assert!(Path::new(out["vae"]["source"].as_str().unwrap()).is_absolute());
+        assert!(dst.join(NORM_STATS_FILE).is_file());
+        let w = candle_core::safetensors::load(dst.join(MERGED_MODEL_FILE), &Device::Cpu).unwrap();
+        assert!(!w.keys().any(|k| is_lora_key(k)));
+        // No temp dir left behind; a second run refuses to overwrite.
+        let left: Vec<_> = std::fs::read_dir(dst.parent().unwrap()).unwrap().collect();
+        assert_eq!(left.len(), 1);
+        let e = merge_lora_checkpoint(&src, &dst, false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("exists"), "{e}");
+        // A checkpoint without LoRA is an error naming the section.
+        let e = merge_lora_checkpoint(&dst, &dir.path().join("x"), false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model.lora"), "{e}");
+    }
+}
