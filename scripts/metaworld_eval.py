@@ -15,7 +15,9 @@ chunk, execute its first `--execute-first` actions (each mapped back to Meta-Wor
 gripper effort = 1 - 2 * gripper, and applied for ACTION_REPEAT env steps as in the demos), then
 re-plan. An episode succeeds when Meta-World's `info["success"]` is set within `--max-steps`
 policy steps. `--policy expert` queries Meta-World's scripted policy every step (closed loop, no
-chunking) through the same 7-D round trip: the ceiling. Prints the success table, writes
+chunking) through the same 7-D round trip: the ceiling; `--policy mean` executes the dataset's mean
+action every step (what an action-blind policy that learnt only the average would do), `--policy
+random` uniform random actions (baselines). Prints the success table, writes
 OUT/results.json and one mp4 per episode (`--videos-per-task`).
 """
 
@@ -78,18 +80,25 @@ class ServerPolicy:
         return actions
 
 
-def run_episode(env, mt1, task, placement, policy, args, ep_seed):
+def run_episode(env, mt1, task, placement, policy, args, ep_seed, mean_action=None):
     """Returns (success, success_step, steps, frames, executed 7-D actions, instruction)."""
     obs = C.reset(env, mt1, placement)
     instr = C.instruction(task, args.instruction_index if args.instruction_index >= 0 else placement)
     frames, executed = [], []
-    expert = C.expert(task) if policy is None else None
+    expert = C.expert(task) if args.policy == "expert" else None
+    rng = np.random.default_rng(ep_seed) if args.policy == "random" else None
     queue: list[np.ndarray] = []
     requests = 0
     for t in range(args.max_steps):
         frame = C.render(env)
         frames.append(frame)
-        if expert is not None:
+        if mean_action is not None:
+            a7 = mean_action
+        elif rng is not None:
+            a7 = np.zeros(C.ACTION_DIM, np.float32)
+            a7[:3] = rng.uniform(-1.0, 1.0, 3)
+            a7[6] = rng.uniform(0.0, 1.0)
+        elif expert is not None:
             a7 = C.mw_to_vla(np.clip(expert.get_action(obs), -1.0, 1.0))
         else:
             if not queue:
@@ -122,8 +131,12 @@ def save_mp4(path: pathlib.Path, frames, fps: float, scale: int):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", choices=["server", "expert"], default="server",
-                    help="`server`: a running videovla serve; `expert`: Meta-World's scripted policy (ceiling)")
+    ap.add_argument("--policy", choices=["server", "expert", "mean", "random"], default="server",
+                    help="`server`: a running videovla serve; `expert`: Meta-World's scripted policy (ceiling); "
+                         "`mean`: the dataset's mean action every step (baseline; needs --norm-stats); "
+                         "`random`: uniform random xyz in [-1, 1] and gripper in [0, 1] every step (baseline)")
+    ap.add_argument("--norm-stats", default=None,
+                    help="norm_stats.json whose `mean` action `--policy mean` executes (key: --unnorm-key or the only one)")
     ap.add_argument("--protocol", choices=["ws", "http"], default="ws", help="openpi websocket or POST /act")
     ap.add_argument("--host", default="127.0.0.1", help="server host")
     ap.add_argument("--port", type=int, default=8000, help="server port")
@@ -150,6 +163,15 @@ def main():
     out = pathlib.Path(args.out)
     (out / "videos").mkdir(parents=True, exist_ok=True)
     policy = ServerPolicy(args) if args.policy == "server" else None
+    mean_action = None
+    if args.policy == "mean":
+        if not args.norm_stats:
+            ap.error("--policy mean needs --norm-stats")
+        stats = json.loads(pathlib.Path(args.norm_stats).read_text())
+        key = args.unnorm_key or (next(iter(stats)) if len(stats) == 1 else None)
+        if key not in stats:
+            ap.error(f"--unnorm-key must name one of {list(stats)}")
+        mean_action = np.asarray(stats[key]["action"]["mean"], np.float32)
     results = {"policy": args.policy, "tasks": {}, "execute_first": args.execute_first,
                "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, "camera": C.CAMERA,
                "image_size": args.size, "eval_seed": C.EVAL_SEED,
@@ -163,7 +185,7 @@ def main():
         t0 = time.time()
         for e in range(args.episodes):
             ok, sstep, steps, frames, acts, instr = run_episode(
-                env, mt1, task, e, policy, args, ep_seed=args.seed * 1_000_003 + e * 1000)
+                env, mt1, task, e, policy, args, ep_seed=args.seed * 1_000_003 + e * 1000, mean_action=mean_action)
             eps.append({"placement": e, "success": ok, "success_step": sstep, "steps": steps, "instruction": instr,
                         "mean_abs_action": np.abs(np.stack(acts)).mean(0).round(4).tolist()})
             if e < args.videos_per_task:

@@ -209,14 +209,21 @@ fn decodes_h264_video_features_like_lerobot() {
     }
     assert_eq!(row, n, "one frame per dataset row");
     let mean = sum as f64 / count as f64;
-    println!("openh264 vs PyAV/FFmpeg rgb24: max |diff| {max}, mean |diff| {mean:.3} over {n} frames");
+    println!(
+        "openh264 vs PyAV/FFmpeg rgb24: max |diff| {max}, mean |diff| {mean:.3} over {n} frames"
+    );
     // Same decoded YUV (H.264 decoding is bit-exact); the YUV->RGB conversion rounds differently
     // from FFmpeg's SIMD path (measured: max 2, mean ~0.6).
     assert!(max <= 2 && mean < 0.8, "max {max} mean {mean}");
 
     // Through the registry into training windows.
-    let od = OpenedDataset::open(&root, "lerobot", &Registry::builtin(), ReadOptions::default())
-        .unwrap();
+    let od = OpenedDataset::open(
+        &root,
+        "lerobot",
+        &Registry::builtin(),
+        ReadOptions::default(),
+    )
+    .unwrap();
     let (raw, std) = od.episode(1).unwrap();
     let spec = videovla::data::window::WindowSpec {
         num_frames: 5,
@@ -225,7 +232,15 @@ fn decodes_h264_video_features_like_lerobot() {
         ..Default::default()
     };
     let ws = videovla::data::window::make_windows(
-        "lerobot", 1, &raw, &std, "observation.images.image", "task", &spec, None, &[0, 3],
+        "lerobot",
+        1,
+        &raw,
+        &std,
+        "observation.images.image",
+        "task",
+        &spec,
+        None,
+        &[0, 3],
     )
     .unwrap();
     assert_eq!(ws.len(), 2);

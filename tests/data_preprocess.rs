@@ -76,7 +76,10 @@ fn cache_equals_on_the_fly_encoding() {
     let idx = cache.index();
     assert_eq!(idx.shapes.latent, vec![4, 3, 8, 8]);
     assert_eq!(idx.shapes.text, vec![16, 32]);
-    assert!(idx.instructions.len() >= 2 && idx.instructions.len() < 12, "deduplicated");
+    assert!(
+        idx.instructions.len() >= 2 && idx.instructions.len() < 12,
+        "deduplicated"
+    );
 
     // On the fly: the loader's windows, the VAE and T5 loaded here.
     let dev = Device::Cpu;
@@ -125,7 +128,10 @@ fn cache_equals_on_the_fly_encoding() {
             .unwrap();
         let post = vae.encode(&x).unwrap();
         max_vae = max_vae
-            .max(common::max_abs(&s.video_mean, &post.mean.squeeze(0).unwrap()))
+            .max(common::max_abs(
+                &s.video_mean,
+                &post.mean.squeeze(0).unwrap(),
+            ))
             .max(common::max_abs(
                 &s.video_logvar,
                 &post.logvar.squeeze(0).unwrap(),
@@ -139,7 +145,11 @@ fn cache_equals_on_the_fly_encoding() {
         let (raw_a, _) = action_chunk(&std, s.meta.step, &spec, None);
         let want_r: Vec<f32> = raw_a.iter().flatten().copied().collect();
         assert_eq!(
-            s.actions_raw.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            s.actions_raw
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
             want_r
         );
         assert_eq!(s.action_mask, w.action_mask);
@@ -166,13 +176,20 @@ fn cache_equals_on_the_fly_encoding() {
         // The posterior sample helper: scaling_factor * (mean + std * noise).
         let noise = videovla::models::vae::gaussian_noise(s.video_mean.dims(), 9).unwrap();
         let want = ((&s.video_mean
-            + (&s.video_logvar * 0.5).unwrap().exp().unwrap().mul(&noise).unwrap())
+            + (&s.video_logvar * 0.5)
+                .unwrap()
+                .exp()
+                .unwrap()
+                .mul(&noise)
+                .unwrap())
         .unwrap()
             * 0.7)
             .unwrap();
         assert!(common::max_abs(&s.sample_latents(9).unwrap(), &want) < 1e-6);
     }
-    println!("max |cache - on the fly|: VAE {max_vae:.3e}, T5 {max_t5:.3e}; {padded} padded windows");
+    println!(
+        "max |cache - on the fly|: VAE {max_vae:.3e}, T5 {max_t5:.3e}; {padded} padded windows"
+    );
     assert!(padded > 0, "some windows reach past the episode end");
     assert!(max_vae <= 1e-5, "VAE moments differ by {max_vae}");
     assert!(max_t5 <= 1e-5, "T5 embeddings differ by {max_t5}");
@@ -232,7 +249,11 @@ fn flipped_byte_fails_verify_naming_the_shard() {
     assert!(o.status.success(), "{}", common::stderr(&o));
     let o = common::videovla(&["preprocess", "--verify", "-o", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    assert!(common::stdout(&o).contains("OK: 5 samples"), "{}", common::stdout(&o));
+    assert!(
+        common::stdout(&o).contains("OK: 5 samples"),
+        "{}",
+        common::stdout(&o)
+    );
 
     let p = out.join("shard-00001.safetensors");
     let mut b = std::fs::read(&p).unwrap();
@@ -240,7 +261,10 @@ fn flipped_byte_fails_verify_naming_the_shard() {
     b[at] ^= 0x01;
     std::fs::write(&p, &b).unwrap();
     let e = verify(&out).unwrap_err().to_string();
-    assert!(e.contains("shard-00001.safetensors") && e.contains("sha256"), "{e}");
+    assert!(
+        e.contains("shard-00001.safetensors") && e.contains("sha256"),
+        "{e}"
+    );
     let o = common::videovla(&["preprocess", "--verify", "-o", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(
@@ -249,11 +273,18 @@ fn flipped_byte_fails_verify_naming_the_shard() {
         common::stderr(&o)
     );
     // Unknown config keys are refused.
-    std::fs::write(&cfg_path, r#"{"datasets": [], "bundle": "x", "output": "y", "shardsize": 1}"#)
-        .unwrap();
+    std::fs::write(
+        &cfg_path,
+        r#"{"datasets": [], "bundle": "x", "output": "y", "shardsize": 1}"#,
+    )
+    .unwrap();
     let o = common::videovla(&["preprocess", "--config", cfg_path.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(common::stderr(&o).contains("shardsize"), "{}", common::stderr(&o));
+    assert!(
+        common::stderr(&o).contains("shardsize"),
+        "{}",
+        common::stderr(&o)
+    );
 }
 
 /// The loader with augmentation on: reproducible for a seed whatever the worker count, off is
@@ -298,7 +329,11 @@ fn loader_augmentation_is_seeded_and_off_by_default() {
         l.unwrap().map(|w| w.unwrap().frames).collect()
     };
     let plain = run(2, None);
-    assert_eq!(run(1, Some(AugmentConfig::default())), plain, "off = identity");
+    assert_eq!(
+        run(1, Some(AugmentConfig::default())),
+        plain,
+        "off = identity"
+    );
     let on = AugmentConfig {
         enabled: true,
         ..Default::default()
@@ -306,5 +341,8 @@ fn loader_augmentation_is_seeded_and_off_by_default() {
     let a = run(1, Some(on.clone()));
     assert_eq!(a, run(2, Some(on)), "same windows for 1 and 2 workers");
     assert_eq!(a.len(), plain.len());
-    assert!(a.iter().zip(&plain).all(|(x, y)| x != y), "every window augmented");
+    assert!(
+        a.iter().zip(&plain).all(|(x, y)| x != y),
+        "every window augmented"
+    );
 }

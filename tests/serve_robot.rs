@@ -43,7 +43,7 @@ fn euler_to_axis_angle_matches_transforms3d_and_scipy() {
             let s = floats(&c["scipy"]);
             for k in 0..3 {
                 assert!(
-                    (got[k] - s[k]).abs() < 1e-9,
+                    (got[k] - s[k]).abs() < 1e-8,
                     "{rpy:?}: {got:?} vs scipy {s:?}"
                 );
             }

@@ -18,11 +18,32 @@ pub struct MergeLoraArgs {
     /// Replace an existing output directory.
     #[arg(long)]
     pub force: bool,
+    /// Adapter file to merge into a plain `--checkpoint` instead: diffusers
+    /// `pytorch_lora_weights.safetensors` or PEFT `adapter_model.safetensors` (rank and targets
+    /// are read from its keys).
+    #[arg(long)]
+    pub lora: Option<PathBuf>,
+    /// lora_alpha of the `--lora` file (default: its rank, i.e. scale 1, as diffusers assumes for
+    /// files without alphas).
+    #[arg(long, requires = "lora")]
+    pub lora_alpha: Option<f64>,
 }
 
 pub fn run(_g: &GlobalOpts, a: MergeLoraArgs) -> Result<()> {
-    let s = videovla::train::merge::merge_lora_checkpoint(&a.checkpoint, &a.output, a.force)
-        .with_context(|| format!("merge-lora {}", a.checkpoint.display()))?;
+    let ext = a
+        .lora
+        .clone()
+        .map(|file| videovla::train::merge::ExternalLora {
+            file,
+            alpha: a.lora_alpha,
+        });
+    let s = videovla::train::merge::merge_lora_checkpoint(
+        &a.checkpoint,
+        &a.output,
+        a.force,
+        ext.as_ref(),
+    )
+    .with_context(|| format!("merge-lora {}", a.checkpoint.display()))?;
     tracing::info!(
         "merged {} LoRA modules (rank {}, alpha {}, scale {}) from {} into {} ({} tensors)",
         s.modules,

@@ -457,7 +457,9 @@ mod tests {
         // A constant frame stays constant under any crop; a horizontal ramp keeps its slope
         // scaled by the crop width.
         let s = spec(4, 8, 1);
-        let mut x: Vec<f32> = (0..3 * 32).map(|i| (i % 8) as f32 / 7.0 * 2.0 - 1.0).collect();
+        let mut x: Vec<f32> = (0..3 * 32)
+            .map(|i| (i % 8) as f32 / 7.0 * 2.0 - 1.0)
+            .collect();
         let p = AugmentParams {
             crop: Some(CropBox {
                 top: 1,
@@ -472,10 +474,10 @@ mod tests {
         };
         apply(&mut x, &s, &p);
         // Output x maps to source column 2 + ((x + 0.5) * 0.5 - 0.5) clamped at 0.
-        for ox in 0..8 {
-            let src = (((ox as f64 + 0.5) * 0.5 - 0.5).max(0.0)).min(3.0) + 2.0;
+        for (ox, got) in x.iter().take(8).enumerate() {
+            let src = ((ox as f64 + 0.5) * 0.5 - 0.5).clamp(0.0, 3.0) + 2.0;
             let want = (src / 7.0 * 2.0 - 1.0) as f32;
-            assert!((x[ox] - want).abs() < 1e-6, "{ox}: {} vs {want}", x[ox]);
+            assert!((got - want).abs() < 1e-6, "{ox}: {got} vs {want}");
         }
     }
 
@@ -503,9 +505,18 @@ mod tests {
             x
         };
         let cases: Vec<(&str, Vec<f32>)> = vec![
-            ("brightness", run(&|x| adjust_brightness(x, fac("brightness")))),
-            ("contrast", run(&|x| adjust_contrast(x, hw, fac("contrast")))),
-            ("saturation", run(&|x| adjust_saturation(x, hw, fac("saturation")))),
+            (
+                "brightness",
+                run(&|x| adjust_brightness(x, fac("brightness"))),
+            ),
+            (
+                "contrast",
+                run(&|x| adjust_contrast(x, hw, fac("contrast"))),
+            ),
+            (
+                "saturation",
+                run(&|x| adjust_saturation(x, hw, fac("saturation"))),
+            ),
             ("hue", run(&|x| adjust_hue(x, hw, fac("hue")))),
             ("hue_neg", run(&|x| adjust_hue(x, hw, fac("hue_neg")))),
             (

@@ -164,7 +164,9 @@ impl CacheIndex {
         self.samples.len().div_ceil(self.shard_size.max(1))
     }
     pub fn num_text_shards(&self) -> usize {
-        self.instructions.len().div_ceil(self.text_shard_size.max(1))
+        self.instructions
+            .len()
+            .div_ceil(self.text_shard_size.max(1))
     }
     /// File name of video shard `k`.
     pub fn shard_file(k: usize) -> String {
@@ -265,7 +267,11 @@ pub fn file_fingerprint(path: &Path) -> Result<String> {
     for f in files {
         h.update(std::fs::read(&f).map_err(|e| Error::io(&f, e))?);
     }
-    Ok(h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect())
+    Ok(h.finalize()
+        .iter()
+        .take(8)
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 /// Identity of a model directory: SHA-256 (16 hex) of `config.json` and the weight files'
@@ -474,7 +480,9 @@ pub struct VerifyReport {
 fn expected_shapes(idx: &CacheIndex, n: usize) -> Vec<(&'static str, DType, Vec<usize>)> {
     let s = &idx.shapes;
     let lat: Vec<usize> = std::iter::once(n).chain(s.latent.iter().copied()).collect();
-    let act: Vec<usize> = std::iter::once(n).chain(s.actions.iter().copied()).collect();
+    let act: Vec<usize> = std::iter::once(n)
+        .chain(s.actions.iter().copied())
+        .collect();
     vec![
         (T_MEAN, DType::F32, lat.clone()),
         (T_LOGVAR, DType::F32, lat),
@@ -628,7 +636,10 @@ mod tests {
         let b = Tensor::new(&[1u8, 0], &Device::Cpu).unwrap();
         let bytes = safetensors_bytes(&[("a", &a), ("b", &b)]).unwrap();
         let t = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-        assert_eq!(t["a"].to_vec2::<f32>().unwrap(), a.to_vec2::<f32>().unwrap());
+        assert_eq!(
+            t["a"].to_vec2::<f32>().unwrap(),
+            a.to_vec2::<f32>().unwrap()
+        );
         assert_eq!(t["b"].to_vec1::<u8>().unwrap(), vec![1, 0]);
         assert_eq!(sha256_hex(b"abc").len(), 64);
     }

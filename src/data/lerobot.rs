@@ -246,9 +246,11 @@ fn image_bytes(a: &ArrayRef, rows: &[usize], what: &str) -> Result<Vec<Vec<u8>>>
 }
 
 /// v3.0 default `video_path` (`DEFAULT_VIDEO_PATH` of lerobot `datasets/utils.py`).
-const DEFAULT_VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+const DEFAULT_VIDEO_PATH: &str =
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 /// v2.x default `video_path`.
-const LEGACY_VIDEO_PATH: &str = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4";
+const LEGACY_VIDEO_PATH: &str =
+    "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4";
 
 /// Lossless, quickly written PNG of a decoded frame (decoded again by the window builder).
 fn png_fast(img: &image::RgbImage) -> Result<Vec<u8>> {

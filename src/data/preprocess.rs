@@ -196,19 +196,24 @@ pub fn prepare(cfg: &PreprocessConfig) -> Result<Prepared> {
         Some(p) => Registry::with_file(p)?,
         None => Registry::builtin(),
     };
-    let stats_path = cfg.norm_stats.clone().or(bundle.norm_stats.clone()).ok_or_else(|| {
-        Error::msg(format!(
+    let stats_path = cfg
+        .norm_stats
+        .clone()
+        .or(bundle.norm_stats.clone())
+        .ok_or_else(|| {
+            Error::msg(format!(
             "no norm stats: {} has no norm_stats.json and the config sets no `norm_stats` (write \
              one with `videovla stats`)",
             cfg.bundle.display()
         ))
-    })?;
+        })?;
     let all = read_norm_stats(&stats_path)?;
     let mut datasets = Vec::new();
     let mut stats = NormStats::new();
     for d in &cfg.datasets {
-        let ds = OpenedDataset::open(&d.path, &d.name, &registry, ReadOptions::default())
-            .map_err(|e| Error::msg(format!("opening {} as `{}`: {e}", d.path.display(), d.name)))?;
+        let ds = OpenedDataset::open(&d.path, &d.name, &registry, ReadOptions::default()).map_err(
+            |e| Error::msg(format!("opening {} as `{}`: {e}", d.path.display(), d.name)),
+        )?;
         let st = all.get(&ds.name).ok_or_else(|| {
             Error::msg(format!(
                 "{}: no entry for dataset `{}` (has: {}); run `videovla stats --dataset {}`",
@@ -295,10 +300,7 @@ fn short_hash(v: &impl Serialize) -> String {
 
 /// Encodes windows `[i]` (frames `[F, 3, H, W]` in [-1, 1]) with the VAE: `(mean, logvar)`,
 /// each `[C, F', h, w]` f32.
-pub fn encode_window(
-    vae: &AutoencoderKLCogVideoX,
-    frames: &Tensor,
-) -> Result<(Tensor, Tensor)> {
+pub fn encode_window(vae: &AutoencoderKLCogVideoX, frames: &Tensor) -> Result<(Tensor, Tensor)> {
     let x = frames
         .permute((1, 0, 2, 3))?
         .unsqueeze(0)?
@@ -306,7 +308,9 @@ pub fn encode_window(
         .to_dtype(vae.dtype())?;
     let post = vae.encode(&x)?;
     let f = |t: &Tensor| -> Result<Tensor> {
-        Ok(t.squeeze(0)?.to_dtype(DType::F32)?.to_device(&Device::Cpu)?)
+        Ok(t.squeeze(0)?
+            .to_dtype(DType::F32)?
+            .to_device(&Device::Cpu)?)
     };
     Ok((f(&post.mean)?, f(&post.logvar)?))
 }
@@ -421,7 +425,11 @@ pub fn run(cfg: &PreprocessConfig, opts: &RunOptions) -> Result<RunReport> {
 
     // T5 first (loaded only if some text shard is missing), dropped before the VAE loads.
     let text_todo: Vec<usize> = (0..idx.num_text_shards())
-        .filter(|k| !idx.text_shards.iter().any(|e| e.start == k * idx.text_shard_size))
+        .filter(|k| {
+            !idx.text_shards
+                .iter()
+                .any(|e| e.start == k * idx.text_shard_size)
+        })
         .collect();
     if !text_todo.is_empty() {
         let tokenizer = T5Tokenizer::from_path(&bundle.tokenizer)?;

@@ -368,9 +368,11 @@ mod tests {
     #[test]
     fn lk_recovers_a_known_translation() {
         let lk = LkParams::default();
-        for shift in [(1.5f32, -2.25f32), (6.3, 4.1), (-11.0, 7.5)] {
-            let a = Pyramid::new(&image(128, 128, (0.0, 0.0)), lk.max_level, lk.win_radius);
-            let b = Pyramid::new(&image(128, 128, shift), lk.max_level, lk.win_radius);
+        // Shifts stay below the texture's shortest period (12.5 px along (0.41, -0.29)): a
+        // shift of one period, e.g. (-11, 7.5), is locally ambiguous for any LK tracker.
+        for shift in [(1.5f32, -2.25f32), (6.3, 4.1), (-4.5, 3.5)] {
+            let a = Pyramid::new(&image(256, 256, (0.0, 0.0)), lk.max_level, lk.win_radius);
+            let b = Pyramid::new(&image(256, 256, shift), lk.max_level, lk.win_radius);
             let pts = good_features(a.base(), &CornerParams::default(), 20);
             assert!(pts.len() >= 20, "only {} corners", pts.len());
             let out = track(&a, &b, &pts, &lk);

@@ -136,6 +136,7 @@ pub fn parse_hub_id(s: &str) -> Option<HubId> {
 
 /// What a source must provide.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(not(feature = "hub"), allow(dead_code))]
 pub enum Kind {
     /// A model directory: `config.json` + weights (`<stem>.safetensors.index.json` and its
     /// shards, or `<stem>.safetensors`), under the default subfolder, else the root.
@@ -152,6 +153,7 @@ pub enum Kind {
 }
 
 const TOKENIZER_FILES: &[&str] = &["tokenizer.json", "spiece.model"];
+#[cfg_attr(not(feature = "hub"), allow(dead_code))]
 const TOKENIZER_EXTRAS: &[&str] = &["tokenizer_config.json", "special_tokens_map.json"];
 const CONFIG: &str = "config.json";
 

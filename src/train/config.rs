@@ -302,6 +302,14 @@ pub struct ValidationSection {
     /// Held-out windows sampled open loop for the action MSE (0 = skip).
     #[serde(default = "default_open_loop")]
     pub open_loop_windows: usize,
+    /// Action chunks sampled per open-loop window (independent noise); the MSE is reported for
+    /// the first sample alone and for the mean of all of them (an estimate of the policy's mean).
+    #[serde(default = "default_open_loop_samples")]
+    pub open_loop_samples: usize,
+}
+
+fn default_open_loop_samples() -> usize {
+    1
 }
 
 impl Default for ValidationSection {
@@ -460,6 +468,11 @@ impl TrainConfig {
             let c = Config::load(name, &[])?;
             doc["config"] = serde_json::to_value(&c).map_err(|e| bad(e.to_string()))?;
         }
+        if !overrides.is_empty() {
+            // Round-trip through the struct so fields left to their defaults can be set too.
+            let full: Self = serde_json::from_value(doc).map_err(|e| bad(e.to_string()))?;
+            doc = serde_json::to_value(&full).map_err(|e| bad(e.to_string()))?;
+        }
         for o in overrides {
             crate::config::set_path(&mut doc, o)?;
         }
@@ -520,7 +533,7 @@ impl TrainConfig {
         for (i, d) in self.data.datasets.iter().enumerate() {
             if !(d.weight.is_finite() && d.weight > 0.0) {
                 return Err(Error::field(
-                    &format!("data.datasets[{i}].weight"),
+                    format!("data.datasets[{i}].weight"),
                     d.weight,
                     "a finite number > 0",
                 ));
@@ -551,7 +564,7 @@ impl TrainConfig {
                 "each in [0, 1)",
             ));
         }
-        if !(o.eps > 0.0) || !(o.weight_decay >= 0.0) {
+        if o.eps.is_nan() || o.eps <= 0.0 || o.weight_decay.is_nan() || o.weight_decay < 0.0 {
             return Err(Error::field(
                 "optimizer.eps / weight_decay",
                 format!("{} / {}", o.eps, o.weight_decay),

@@ -3,7 +3,9 @@
 //! checkpoint (no `lora_A`/`lora_B` tensors, `model.lora` removed from the config) atomically:
 //! everything goes to a temporary directory next to the output, is fsynced, then renamed.
 
-use crate::models::transformer::lora::{is_lora_key, merge_into};
+use crate::models::transformer::lora::{
+    is_lora_key, merge_into, strip_lora_file_prefix, LoraConfig, LORA_A_SUFFIX, LORA_TARGETS,
+};
 use crate::models::transformer::TransformerConfig;
 use crate::pipeline::bundle::{CONFIG_FILE, NORM_STATS_FILE};
 use crate::{Error, Result};
@@ -49,6 +51,71 @@ pub fn merge_state_dict(
     Ok((out, n))
 }
 
+/// An adapter file to merge into a plain checkpoint: diffusers' `pytorch_lora_weights.safetensors`
+/// (keys `transformer.…lora_A.weight`) or PEFT's `adapter_model.safetensors` (`base_model.model.…`).
+#[derive(Debug, Clone)]
+pub struct ExternalLora {
+    pub file: PathBuf,
+    /// PEFT `lora_alpha`; None = the rank (scale 1, what diffusers assumes for a file without alphas).
+    pub alpha: Option<f64>,
+}
+
+/// Reads an adapter file into our names, inferring rank and targets from its keys.
+pub fn read_lora_file(
+    path: &Path,
+    alpha: Option<f64>,
+) -> Result<(LoraConfig, HashMap<String, Tensor>)> {
+    let raw = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let mut out = HashMap::new();
+    let mut rank: Option<usize> = None;
+    let mut found = std::collections::BTreeSet::new();
+    for (k, t) in raw {
+        let name = strip_lora_file_prefix(&k).to_string();
+        let module = name.rsplit_once(".lora_").map(|(m, _)| m).unwrap_or("");
+        let target = [
+            (".attn1.to_q", "to_q"),
+            (".attn1.to_k", "to_k"),
+            (".attn1.to_v", "to_v"),
+            (".attn1.to_out.0", "to_out"),
+            (".ff.net.0.proj", "ff"),
+            (".ff.net.2", "ff"),
+        ]
+        .iter()
+        .find(|(suffix, _)| module.ends_with(suffix))
+        .map(|(_, t)| *t);
+        let (true, Some(target)) = (is_lora_key(&name), target) else {
+            return Err(Error::checkpoint(
+                path,
+                format!("`{k}` is not a LoRA matrix of an attention/FFN linear (…to_q.lora_A.weight etc.)"),
+            ));
+        };
+        if name.ends_with(LORA_A_SUFFIX) {
+            let r = t.dim(0)?;
+            if rank.is_some_and(|x| x != r) {
+                return Err(Error::checkpoint(
+                    path,
+                    format!("`{k}` has rank {r}, other adapters {rank:?}"),
+                ));
+            }
+            rank = Some(r);
+        }
+        found.insert(target);
+        out.insert(name, t);
+    }
+    let rank = rank.ok_or_else(|| Error::checkpoint(path, "no `lora_A.weight` tensors"))?;
+    let cfg = LoraConfig {
+        rank,
+        alpha: alpha.unwrap_or(rank as f64),
+        targets: LORA_TARGETS
+            .iter()
+            .filter(|t| found.contains(*t))
+            .map(|t| t.to_string())
+            .collect(),
+        dropout: 0.0,
+    };
+    Ok((cfg, out))
+}
+
 /// A run directory (`latest` -> `step-N`) resolves to its latest step; anything else is used as is.
 fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
     if path.join(CONFIG_FILE).is_file() {
@@ -82,13 +149,34 @@ fn fsync(path: &Path) -> Result<()> {
 /// Reads `src` (a checkpoint directory with `config.json` carrying `model.lora`, or a run
 /// directory), merges, and writes `dst` (must not exist unless `overwrite`): `config.json`
 /// without `lora` (relative component paths made absolute when they exist next to the source),
-/// `model.safetensors` in the source dtypes, and `norm_stats.json` when present.
-pub fn merge_lora_checkpoint(src: &Path, dst: &Path, overwrite: bool) -> Result<MergeSummary> {
+/// `model.safetensors` in the source dtypes, and `norm_stats.json` when present. With
+/// `external`, `src` is a plain checkpoint and the adapters come from that file.
+pub fn merge_lora_checkpoint(
+    src: &Path,
+    dst: &Path,
+    overwrite: bool,
+    external: Option<&ExternalLora>,
+) -> Result<MergeSummary> {
     let src = resolve_checkpoint(src)?;
     let cfg_path = src.join(CONFIG_FILE);
     let mut doc: Value = crate::error::read_json(&cfg_path)?;
-    let cfg: TransformerConfig = serde_json::from_value(model_section(&mut doc).clone())
+    let mut cfg: TransformerConfig = serde_json::from_value(model_section(&mut doc).clone())
         .map_err(|e| Error::checkpoint(&cfg_path, format!("not a transformer config: {e}")))?;
+    let mut tensors = HashMap::new();
+    for f in crate::checkpoint::weight_files(&src)? {
+        tensors.extend(candle_core::safetensors::load(&f, &Device::Cpu)?);
+    }
+    if let Some(x) = external {
+        if cfg.lora.is_some() {
+            return Err(Error::checkpoint(
+                &cfg_path,
+                "the checkpoint already has `model.lora` adapters; merge those first",
+            ));
+        }
+        let (l, adapters) = read_lora_file(&x.file, x.alpha)?;
+        cfg.lora = Some(l);
+        tensors.extend(adapters);
+    }
     cfg.validate("model.")?;
     let lora = cfg.lora.clone().ok_or_else(|| {
         Error::checkpoint(
@@ -96,10 +184,6 @@ pub fn merge_lora_checkpoint(src: &Path, dst: &Path, overwrite: bool) -> Result<
             "the config has no `model.lora` section: nothing to merge",
         )
     })?;
-    let mut tensors = HashMap::new();
-    for f in crate::checkpoint::weight_files(&src)? {
-        tensors.extend(candle_core::safetensors::load(&f, &Device::Cpu)?);
-    }
     let (_, modules) =
         merge_state_dict(&cfg, &mut tensors).map_err(|e| Error::checkpoint(&src, e.to_string()))?;
     // Drop `lora` from the document itself so every other field (and section) stays as written.
@@ -295,6 +379,40 @@ mod tests {
     }
 
     #[test]
+    fn merges_a_diffusers_lora_file_into_a_plain_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = cfg();
+        let t = random(&cfg);
+        let (v_lora, _) = run(&cfg, &t);
+        let (base, adapters): (HashMap<_, _>, HashMap<_, _>) =
+            t.into_iter().partition(|(k, _)| !is_lora_key(k));
+        let mut plain = cfg.clone();
+        plain.lora = None;
+        let src = dir.path().join("base");
+        crate::models::transformer::load::save(&src, &plain, &base).unwrap();
+        // diffusers' `save_lora_weights` layout: `transformer.` prefix, no alphas.
+        let file = dir.path().join("pytorch_lora_weights.safetensors");
+        let prefixed: HashMap<String, Tensor> = adapters
+            .into_iter()
+            .map(|(k, v)| (format!("transformer.{k}"), v))
+            .collect();
+        candle_core::safetensors::save(&prefixed, &file).unwrap();
+        let (l, _) = read_lora_file(&file, None).unwrap();
+        assert_eq!((l.rank, l.alpha), (3, 3.0));
+        assert_eq!(l.targets, cfg.lora.as_ref().unwrap().targets);
+        let dst = dir.path().join("merged");
+        let ext = ExternalLora {
+            file,
+            alpha: Some(5.0),
+        };
+        let s = merge_lora_checkpoint(&src, &dst, false, Some(&ext)).unwrap();
+        assert_eq!(s.modules, 12);
+        let w = candle_core::safetensors::load(dst.join(MERGED_MODEL_FILE), &Device::Cpu).unwrap();
+        let (v_m, _) = run(&plain, &w);
+        assert!(rel(&v_m, &v_lora) < 1e-6);
+    }
+
+    #[test]
     fn merge_checkpoint_writes_plain_config_and_weights() {
         let dir = tempfile::tempdir().unwrap();
         let src = dir.path().join("ckpt");
@@ -307,7 +425,7 @@ mod tests {
         std::fs::write(src.join(CONFIG_FILE), doc.to_string()).unwrap();
         std::fs::write(src.join(NORM_STATS_FILE), "{}").unwrap();
         let dst = dir.path().join("out").join("merged");
-        let s = merge_lora_checkpoint(&src, &dst, false).unwrap();
+        let s = merge_lora_checkpoint(&src, &dst, false, None).unwrap();
         assert_eq!((s.modules, s.rank), (12, 3));
         let out: Value = crate::error::read_json(&dst.join(CONFIG_FILE)).unwrap();
         assert!(out["model"].get("lora").is_none());
@@ -318,12 +436,12 @@ mod tests {
         // No temp dir left behind; a second run refuses to overwrite.
         let left: Vec<_> = std::fs::read_dir(dst.parent().unwrap()).unwrap().collect();
         assert_eq!(left.len(), 1);
-        let e = merge_lora_checkpoint(&src, &dst, false)
+        let e = merge_lora_checkpoint(&src, &dst, false, None)
             .unwrap_err()
             .to_string();
         assert!(e.contains("exists"), "{e}");
         // A checkpoint without LoRA is an error naming the section.
-        let e = merge_lora_checkpoint(&dst, &dir.path().join("x"), false)
+        let e = merge_lora_checkpoint(&dst, &dir.path().join("x"), false, None)
             .unwrap_err()
             .to_string();
         assert!(e.contains("model.lora"), "{e}");

@@ -31,13 +31,24 @@ pub struct ValRecord {
     pub val_loss: f64,
     pub val_video_loss: f64,
     pub val_action_loss: f64,
-    /// Open-loop MSE of the sampled chunk vs the ground truth (unnormalised, real steps).
+    /// Open-loop MSE of the sampled chunk vs the ground truth (unnormalised, real steps); with
+    /// `open_loop_samples` > 1, of the mean of the sampled chunks.
     pub open_loop_mse: Option<f64>,
+    /// Open-loop MSE of the first sampled chunk alone (equal to `open_loop_mse` for 1 sample).
+    #[serde(default)]
+    pub open_loop_mse_first_sample: Option<f64>,
+    /// Chunks averaged per window for `open_loop_mse`.
+    #[serde(default = "one")]
+    pub open_loop_samples: usize,
     /// The same for a constant prediction of the training-set mean action.
     pub mean_action_mse: Option<f64>,
     /// Per action dimension (open loop, unnormalised).
     pub open_loop_mse_per_dim: Option<Vec<f64>>,
     pub windows: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 pub struct MetricsLog {

@@ -579,7 +579,10 @@ impl Run<'_> {
         }
         let post = crate::models::vae::DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
         let z = self.draw(&post, seed)?;
-        Ok((z.to_dtype(DType::F32)? * self.r.config.vae.scaling_factor)?.permute((0, 2, 1, 3, 4))?)
+        Ok(
+            (z.to_dtype(DType::F32)? * self.r.config.vae.scaling_factor)?
+                .permute((0, 2, 1, 3, 4))?,
+        )
     }
 
     /// Loss of one batch with every draw from `seed` (`train`: text dropout, observation noise
@@ -641,16 +644,19 @@ impl Run<'_> {
         })
     }
 
-    /// Open-loop sampling of held-out windows: (MSE vs truth, MSE of the mean action, per dim).
+    /// Open-loop sampling of held-out windows, `samples` chunks per window.
     fn open_loop(
         &self,
         dit: &Transformer,
         data: &Data,
         windows: &[Window],
         seed: u64,
-    ) -> Result<(f64, f64, Vec<f64>)> {
+        samples: usize,
+    ) -> Result<OpenLoop> {
         let cfg = &self.r.config;
-        let mut se = vec![0f64; ACTION_DIM];
+        let samples = samples.max(1);
+        let mut se = [0f64; ACTION_DIM];
+        let mut se_first = 0f64;
         let mut se_mean = 0f64;
         let mut n = 0usize;
         for (ci, chunk) in windows.chunks(self.r.batch_size.max(1)).enumerate() {
@@ -679,10 +685,19 @@ impl Run<'_> {
                 actions: vec![bs, cfg.model.num_action_tokens, cfg.model.action_dim],
                 device: self.dev.clone(),
             };
-            let mut noise = NoiseSource::seeded(mix(&[seed, ci as u64]));
-            let out = sampler.sample(&mut den, &shape, &mut noise, false)?;
-            let pred: Vec<Vec<Vec<f32>>> = out.actions.to_dtype(DType::F32)?.to_vec3()?;
-            for (w, p) in chunk.iter().zip(pred) {
+            // Sample 0 keeps the single-sample noise stream, so 1 sample = the plain metric.
+            let mut draws: Vec<Vec<Vec<Vec<f32>>>> = Vec::with_capacity(samples);
+            for si in 0..samples {
+                let stream = if si == 0 {
+                    mix(&[seed, ci as u64])
+                } else {
+                    mix(&[seed, ci as u64, si as u64])
+                };
+                let mut noise = NoiseSource::seeded(stream);
+                let out = sampler.sample(&mut den, &shape, &mut noise, false)?;
+                draws.push(out.actions.to_dtype(DType::F32)?.to_vec3()?);
+            }
+            for (wi, w) in chunk.iter().enumerate() {
                 let st: &DimStats = data
                     .stats_of(&w.dataset)
                     .ok_or_else(|| Error::msg(format!("no stats for {}", w.dataset)))?;
@@ -692,12 +707,24 @@ impl Run<'_> {
                     }
                     let mut g = *gt;
                     st.unnormalize(&mut g);
-                    let mut a: [f32; ACTION_DIM] = p[k][..ACTION_DIM]
-                        .try_into()
-                        .map_err(|_| Error::msg("action dim mismatch"))?;
-                    st.unnormalize(&mut a);
+                    // Unnormalise each draw, then average (the mean in action units).
+                    let mut avg = [0f32; ACTION_DIM];
+                    let mut first = [0f32; ACTION_DIM];
+                    for (si, d) in draws.iter().enumerate() {
+                        let mut a: [f32; ACTION_DIM] = d[wi][k][..ACTION_DIM]
+                            .try_into()
+                            .map_err(|_| Error::msg("action dim mismatch"))?;
+                        st.unnormalize(&mut a);
+                        if si == 0 {
+                            first = a;
+                        }
+                        for (x, y) in avg.iter_mut().zip(a) {
+                            *x += y / samples as f32;
+                        }
+                    }
                     for d in 0..ACTION_DIM {
-                        se[d] += f64::from(a[d] - g[d]).powi(2);
+                        se[d] += f64::from(avg[d] - g[d]).powi(2);
+                        se_first += f64::from(first[d] - g[d]).powi(2);
                         se_mean += f64::from(st.mean[d] - g[d]).powi(2);
                     }
                     n += 1;
@@ -705,9 +732,23 @@ impl Run<'_> {
             }
         }
         let denom = (n * ACTION_DIM).max(1) as f64;
-        let per_dim: Vec<f64> = se.iter().map(|s| s / n.max(1) as f64).collect();
-        Ok((se.iter().sum::<f64>() / denom, se_mean / denom, per_dim))
+        Ok(OpenLoop {
+            mse: se.iter().sum::<f64>() / denom,
+            mse_first_sample: se_first / denom,
+            mean_action_mse: se_mean / denom,
+            per_dim: se.iter().map(|s| s / n.max(1) as f64).collect(),
+        })
     }
+}
+
+/// Open-loop action errors on held-out windows (unnormalised units, masked steps only).
+struct OpenLoop {
+    /// MSE of the mean of the sampled chunks.
+    mse: f64,
+    mse_first_sample: f64,
+    /// MSE of always predicting the training-set mean action.
+    mean_action_mse: f64,
+    per_dim: Vec<f64>,
 }
 
 fn write_plot(run_dir: &Path, log: &MetricsLog, name: &str) -> Result<()> {
@@ -977,6 +1018,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
                 data,
                 &val_windows[..k],
                 mix(&[r.seed, VAL_SALT, 2 << 32]),
+                r.validation.open_loop_samples,
             )?)
         } else {
             None
@@ -987,9 +1029,11 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
             val_loss: tot.0 / d,
             val_video_loss: tot.1 / d,
             val_action_loss: tot.2 / d,
-            open_loop_mse: ol.as_ref().map(|x| x.0),
-            mean_action_mse: ol.as_ref().map(|x| x.1),
-            open_loop_mse_per_dim: ol.map(|x| x.2),
+            open_loop_mse: ol.as_ref().map(|x| x.mse),
+            open_loop_mse_first_sample: ol.as_ref().map(|x| x.mse_first_sample),
+            open_loop_samples: r.validation.open_loop_samples.max(1),
+            mean_action_mse: ol.as_ref().map(|x| x.mean_action_mse),
+            open_loop_mse_per_dim: ol.map(|x| x.per_dim),
             windows: k,
         })
     };

@@ -27,7 +27,8 @@ pub enum VideoCodec {
 }
 
 /// The advice printed for a video this build cannot decode.
-pub const REENCODE_HINT: &str = "re-encode it to H.264, e.g. `ffmpeg -i IN.mp4 -c:v libx264 -pix_fmt yuv420p -g 2 \
+pub const REENCODE_HINT: &str =
+    "re-encode it to H.264, e.g. `ffmpeg -i IN.mp4 -c:v libx264 -pix_fmt yuv420p -g 2 \
      OUT.mp4`, or record with LeRobot `vcodec=\"h264\"`";
 
 fn mp4_err(path: &Path, e: ::mp4::Error) -> Error {
@@ -43,10 +44,12 @@ fn h264_err(path: &Path, e: openh264::Error) -> Error {
 pub fn sniff_codec(path: &Path) -> Result<VideoCodec> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     // The stsd box: size(4) 'stsd' version/flags(4) entry_count(4) then entry: size(4) fourcc(4).
-    let pos = bytes
-        .windows(4)
-        .position(|w| w == b"stsd")
-        .ok_or_else(|| Error::msg(format!("{}: no stsd box (not an MP4 video?)", path.display())))?;
+    let pos = bytes.windows(4).position(|w| w == b"stsd").ok_or_else(|| {
+        Error::msg(format!(
+            "{}: no stsd box (not an MP4 video?)",
+            path.display()
+        ))
+    })?;
     let at = pos + 4 + 4 + 4 + 4;
     let cc = bytes
         .get(at..at + 4)
@@ -76,31 +79,30 @@ const START_CODE: [u8; 4] = [0, 0, 0, 1];
 
 impl VideoTrack {
     pub fn open(path: &Path) -> Result<Self> {
-        match sniff_codec(path)? {
-            VideoCodec::H264 => {}
-            VideoCodec::Av1 => {
-                return Err(Error::msg(format!(
+        // Not H.264 (or not parseable by the `mp4` crate): name the codec from the raw `stsd`.
+        let unsupported = |why: String| -> Error {
+            match sniff_codec(path) {
+                Ok(VideoCodec::Av1) => Error::msg(format!(
                     "{}: AV1 video: this build decodes H.264 only (no AV1 decoder is linked); {REENCODE_HINT}",
                     path.display()
-                )))
-            }
-            VideoCodec::Other(cc) => {
-                return Err(Error::msg(format!(
+                )),
+                Ok(VideoCodec::Other(cc)) => Error::msg(format!(
                     "{}: `{cc}` video: this build decodes H.264 only; {REENCODE_HINT}",
                     path.display()
-                )))
+                )),
+                Ok(VideoCodec::H264) | Err(_) => Error::msg(why),
             }
-        }
+        };
         let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
         let size = f.metadata().map_err(|e| Error::io(path, e))?.len();
         let reader = ::mp4::Mp4Reader::read_header(std::io::BufReader::new(f), size)
-            .map_err(|e| mp4_err(path, e))?;
+            .map_err(|e| unsupported(mp4_err(path, e).to_string()))?;
         let (track, t) = reader
             .tracks()
             .iter()
             .find(|(_, t)| t.media_type().ok() == Some(::mp4::MediaType::H264))
             .map(|(id, t)| (*id, t))
-            .ok_or_else(|| Error::msg(format!("{}: no H.264 video track", path.display())))?;
+            .ok_or_else(|| unsupported(format!("{}: no H.264 video track", path.display())))?;
         if !t.trafs.is_empty() {
             return Err(Error::msg(format!(
                 "{}: fragmented MP4 is not supported",
@@ -208,7 +210,13 @@ impl VideoTrack {
             use openh264::formats::YUVSource;
             let (w, h) = yuv.dimensions();
             let (sy, su, sv) = yuv.strides();
-            out.push(yuv420_to_rgb(yuv.y(), yuv.u(), yuv.v(), (w, h), (sy, su, sv)));
+            out.push(yuv420_to_rgb(
+                yuv.y(),
+                yuv.u(),
+                yuv.v(),
+                (w, h),
+                (sy, su, sv),
+            ));
         };
         for s in start..=end {
             let sample = self
@@ -240,10 +248,7 @@ impl VideoTrack {
                 push(&mut out, &yuv);
             }
         }
-        for yuv in dec
-            .flush_remaining()
-            .map_err(|e| h264_err(&self.path, e))?
-        {
+        for yuv in dec.flush_remaining().map_err(|e| h264_err(&self.path, e))? {
             push(&mut out, &yuv);
         }
         // The decoded samples' presentation ranks, ascending = the decoder's output order.
@@ -340,7 +345,12 @@ mod tests {
         // Same frames as the openh264 full decode of `read_mp4_frames` (up to the RGB converter).
         let full = crate::video::read_mp4_frames(&p).unwrap();
         for (a, b) in all.iter().zip(&full) {
-            let d = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| x.abs_diff(*y)).max();
+            let d = a
+                .as_raw()
+                .iter()
+                .zip(b.as_raw())
+                .map(|(x, y)| x.abs_diff(*y))
+                .max();
             assert!(d.unwrap() <= 3, "{d:?}");
         }
         for (a, b) in [(0, 0), (3, 7), (15, 19), (17, 17)] {

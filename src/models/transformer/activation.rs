@@ -183,12 +183,12 @@ impl CustomOp1 for GeluTanh {
             CpuStorage::BF16(v) => CpuStorage::BF16(map_half(
                 &v[start..end],
                 |x| x.to_f32(),
-                |x| half::bf16::from_f32(x),
+                half::bf16::from_f32,
             )),
             CpuStorage::F16(v) => CpuStorage::F16(map_half(
                 &v[start..end],
                 |x| x.to_f32(),
-                |x| half::f16::from_f32(x),
+                half::f16::from_f32,
             )),
             _ => candle_core::bail!("gelu: f32, bf16 or f16 expected"),
         };

@@ -84,6 +84,13 @@ struct OutPtr(*mut f32);
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
+impl OutPtr {
+    /// The pointer (a method, so closures capture the whole `Send` wrapper, not the field).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// QK LayerNorm (+ RoPE on the video rows) of a projection output.
 ///
 /// `x` `[B, S, heads·hd]` (any float dtype), `weight`/`bias` `[hd]` f32; `rope`: the tables and
@@ -102,7 +109,7 @@ pub fn qk_norm_rope(
 ) -> candle_core::Result<Tensor> {
     let (b, s, d) = x.dims3()?;
     let hd = d / heads;
-    if hd * heads != d || hd % 2 != 0 {
+    if hd * heads != d || !hd.is_multiple_of(2) {
         candle_core::bail!("qk_norm_rope: width {d} is not heads {heads} x an even head dim");
     }
     let x = to_f32_contiguous(x)?;
@@ -218,7 +225,6 @@ pub fn attention(
         with_f32(&k, |ks| {
             with_f32(&v, |vs| {
                 tiles.par_iter().for_each(|&(bi, hi, r0, n, keys)| {
-                    let dst = dst;
                     SCRATCH.with(|sc| {
                         let mut sc = sc.borrow_mut();
                         if sc.len() < n * keys {
@@ -261,7 +267,7 @@ pub fn attention(
                             let max = sr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                             inv[i] = 1.0 / exp_sub_slice(sr, max);
                         }
-                        let op = unsafe { dst.0.add((bi * s + r0) * h * hd + head) };
+                        let op = unsafe { dst.get().add((bi * s + r0) * h * hd + head) };
                         // SAFETY: as above; the destination rows r0..r0+n of head hi are
                         // written by this tile only.
                         unsafe {
