@@ -54,6 +54,12 @@ class ServerPolicy:
             self.url = f"http://{args.host}:{args.port}/act"
         self.latencies_ms: list[float] = []
 
+    def close(self):
+        # openpi-client has no close(); closing its connection ends the session with a close frame.
+        ws = getattr(getattr(self, "client", None), "_ws", None)
+        if ws is not None:
+            ws.close()
+
     def chunk(self, image: np.ndarray, instruction: str, seed: int) -> np.ndarray:
         t0 = time.perf_counter()
         if self.args.protocol == "ws":
@@ -196,6 +202,8 @@ def main():
         n_ok = sum(x["success"] for x in eps)
         results["tasks"][task] = {"episodes": len(eps), "successes": n_ok, "success_rate": n_ok / len(eps),
                                   "seconds": round(time.time() - t0, 1), "episode_results": eps}
+    if policy is not None:
+        policy.close()
     if policy is not None and policy.latencies_ms:
         lat = np.asarray(policy.latencies_ms)
         results["requests"] = int(lat.size)
