@@ -1,7 +1,9 @@
 //! `videovla train` end to end on the tiny demo recipe with the TFDS-written RLDS fixture:
 //! resume after an exit reproduces the uninterrupted loss sequence and weights bit for bit; a
 //! `kill -9` in the middle of a checkpoint write leaves the previous checkpoint loadable (by
-//! `videovla predict`) and resuming from it again reproduces the uninterrupted run.
+//! `videovla predict`) and resuming from it again reproduces the uninterrupted run. Training
+//! from a `videovla preprocess` latent cache runs, resumes bit for bit and refuses a recipe the
+//! cache was not built for.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -213,6 +215,119 @@ fn refusals_are_clear() {
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && e.contains("trainable.patterns"),
+        "{e}"
+    );
+}
+
+/// Preprocesses the fixture windows with the tiny bundle (as tests/data_preprocess.rs) into `out`.
+fn preprocess(out: &Path) {
+    use videovla::data::preprocess::{run, PreprocessConfig, PreprocessDataset, RunOptions};
+    let data = root().join("tests/fixtures/rlds");
+    let cfg = PreprocessConfig {
+        datasets: vec![
+            PreprocessDataset {
+                name: "fractal20220817_data".into(),
+                path: data.clone(),
+                max_episodes: Some(2),
+            },
+            PreprocessDataset {
+                name: "bridge_orig".into(),
+                path: data,
+                max_episodes: Some(1),
+            },
+        ],
+        registry: None,
+        bundle: root().join("assets/tiny-videovla"),
+        window: None,
+        start_stride: 7,
+        norm_stats: None,
+        output: out.to_path_buf(),
+        shard_size: 3,
+        text_shard_size: 2,
+        text_batch_size: 2,
+    };
+    run(&cfg, &RunOptions::default()).unwrap();
+}
+
+/// The recipe of [`train_args`] reading its training windows from `cache` (fractal episode 1
+/// held out for the on-the-fly validation; the bundle's norm stats, which the cache used).
+fn cached_train_args(run: &Path, cache: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a = train_args(run);
+    for s in [
+        format!("data.latent_cache={}", cache.display()),
+        "data.norm_stats=assets/tiny-videovla/norm_stats.json".into(),
+        r#"data.holdout.episodes={"fractal20220817_data": [1], "bridge_orig": []}"#.into(),
+    ]
+    .into_iter()
+    .chain(extra.iter().map(|s| s.to_string()))
+    {
+        a.push("--set".into());
+        a.push(s);
+    }
+    a
+}
+
+#[test]
+fn trains_from_the_latent_cache_and_resumes_bit_for_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    preprocess(&cache);
+
+    // A: uninterrupted, from the cache.
+    let a = tmp.path().join("a");
+    ok(cmd(&cached_train_args(&a, &cache, &[])));
+    let la = losses(&a);
+    assert_eq!(la.len(), STEPS, "{la:?}");
+    assert!(la.iter().all(|x| x.1.is_finite() && x.1 > 0.0), "{la:?}");
+    assert!(
+        la.windows(2).any(|w| w[0].1 != w[1].1),
+        "the loss never changes: {la:?}"
+    );
+    // Validation (held-out fractal episode 1) is encoded on the fly.
+    let (_, val) = videovla::train::metrics::read_metrics(&a.join("metrics.jsonl")).unwrap();
+    assert!(
+        val.last().is_some_and(|v| v.val_loss.is_finite()),
+        "{val:?}"
+    );
+
+    // B: exits after the step-2 checkpoint, resumes (the recipe, cache path included, comes
+    // from the checkpoint): same losses and weights bit for bit.
+    let b = tmp.path().join("b");
+    let mut c = cmd(&cached_train_args(&b, &cache, &[]));
+    c.env(videovla::train::trainer::EXIT_ENV, EVERY.to_string());
+    ok(c);
+    assert_eq!(losses(&b).len(), EVERY);
+    ok(cmd(&resume_args(&b)));
+    assert_eq!(losses(&b), la, "resumed loss sequence differs");
+    assert!(
+        weights(&b, STEPS) == weights(&a, STEPS),
+        "resumed weights differ"
+    );
+
+    // A recipe the cache was not built for is refused, naming the field and both values.
+    let out = cmd(&cached_train_args(
+        &tmp.path().join("m"),
+        &cache,
+        &["config.model.sample_frames=5"],
+    ))
+    .output()
+    .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("config.model.sample_frames") && e.contains("is 5"),
+        "{e}"
+    );
+    assert!(e.contains("but 9 in the cache"), "{e}");
+    let out = cmd(&cached_train_args(
+        &tmp.path().join("n"),
+        &cache,
+        &["data.norm_stats=null"],
+    ))
+    .output()
+    .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("data.norm_stats") && e.contains("norm-stats hash"),
         "{e}"
     );
 }

@@ -6,7 +6,9 @@ mod common;
 use candle_core::{DType, Device, Tensor};
 use common::{fixture, load_tensors, manifest, max_abs, rel_l2};
 use std::collections::HashMap;
-use videovla::models::vae::{frame_chunks, to_frame_major, AutoencoderKLCogVideoX, Tiling};
+use videovla::models::vae::{
+    frame_chunks, to_frame_major, AutoencoderKLCogVideoX, Tiling, VaeParts,
+};
 
 const TOL: f64 = 1e-5;
 
@@ -117,9 +119,10 @@ fn encode_17_frames_two_chunks_with_cache() {
     let want: Vec<(usize, usize)> = serde_json::from_value(entry["chunks"].clone()).unwrap();
     assert_eq!(chunks, want);
     let xf = to_frame_major(x).unwrap();
-    let mut cache = vae.encoder.new_cache();
+    let mut cache = vae.encoder().unwrap().new_cache();
     let h0 = vae
-        .encoder
+        .encoder()
+        .unwrap()
         .forward(&xf.narrow(1, 0, 9).unwrap(), &mut cache)
         .unwrap();
     check(
@@ -127,7 +130,7 @@ fn encode_17_frames_two_chunks_with_cache() {
         &h0.permute((0, 2, 1, 3, 4)).unwrap(),
         &t["intermediates.chunk0_moments"],
     );
-    let named = cache_by_name(vae.encoder.cache_names(), &cache, "encoder.");
+    let named = cache_by_name(vae.encoder().unwrap().cache_names(), &cache, "encoder.");
     let mut n = 0;
     for (k, want) in t
         .iter()
@@ -143,7 +146,8 @@ fn encode_17_frames_two_chunks_with_cache() {
     }
     assert!(n >= 3);
     let h1 = vae
-        .encoder
+        .encoder()
+        .unwrap()
         .forward(&xf.narrow(1, 9, 8).unwrap(), &mut cache)
         .unwrap();
     check(
@@ -166,9 +170,10 @@ fn decode_13_latents_six_chunks_with_cache() {
         want
     );
     let zf = to_frame_major(z).unwrap();
-    let mut cache = vae.decoder.new_cache();
+    let mut cache = vae.decoder().unwrap().new_cache();
     let y0 = vae
-        .decoder
+        .decoder()
+        .unwrap()
         .forward(&zf.narrow(1, 0, 3).unwrap(), &mut cache)
         .unwrap();
     check(
@@ -176,7 +181,7 @@ fn decode_13_latents_six_chunks_with_cache() {
         &y0.permute((0, 2, 1, 3, 4)).unwrap(),
         &t["intermediates.chunk0_sample"],
     );
-    let named = cache_by_name(vae.decoder.cache_names(), &cache, "decoder.");
+    let named = cache_by_name(vae.decoder().unwrap().cache_names(), &cache, "decoder.");
     for (k, want) in t
         .iter()
         .filter_map(|(k, v)| k.strip_prefix("intermediates.cache.").map(|k| (k, v)))
@@ -373,4 +378,41 @@ fn f16_generic_path_is_close() {
     let y = vae.decode(&t["inputs.z"]).unwrap();
     let r = rel_l2(&y.to_dtype(DType::F32).unwrap(), &t["outputs.sample"]);
     assert!(r < 2e-2, "f16 decode rel-L2 {r:.3e}");
+}
+
+#[test]
+fn encoder_only_and_decoder_only_loads_match_the_reference() {
+    // predict/serve/train build only the encoder, imagine loads the decoder after the DiT.
+    let m = manifest("vae");
+    for (name, half) in [
+        ("encode_a_9", VaeParts::Encoder),
+        ("decode_a_3", VaeParts::Decoder),
+    ] {
+        let entry = &m["cases"][name];
+        let model = fixture(entry["model"].as_str().unwrap());
+        let t = load_tensors(&fixture("vae").join(entry["file"].as_str().unwrap()));
+        let vae =
+            AutoencoderKLCogVideoX::load_parts(&model, DType::F32, &Device::Cpu, half).unwrap();
+        match half {
+            VaeParts::Encoder => {
+                let post = vae.encode(&t["inputs.sample"]).unwrap();
+                check("encoder-only mean", post.mode(), &t["outputs.latent_mean"]);
+                let z = Tensor::zeros(
+                    (1, vae.cfg.latent_channels, 1, 2, 2),
+                    DType::F32,
+                    &Device::Cpu,
+                )
+                .unwrap();
+                let e = vae.decode(&z).unwrap_err().to_string();
+                assert!(e.contains("without its decoder"), "{e}");
+            }
+            _ => {
+                let got = vae.decode(&t["inputs.z"]).unwrap();
+                check("decoder-only sample", &got, &t["outputs.sample"]);
+                let x = Tensor::zeros((1, 3, 1, 8, 8), DType::F32, &Device::Cpu).unwrap();
+                let e = vae.encode(&x).unwrap_err().to_string();
+                assert!(e.contains("without its encoder"), "{e}");
+            }
+        }
+    }
 }

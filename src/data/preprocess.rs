@@ -41,7 +41,7 @@ use super::stats::{read_norm_stats, NormStats};
 use super::transforms::{instruction, ACTION_DIM};
 use super::window::{action_chunk, make_windows, WindowSpec, VAE_TIME_STRIDE};
 use crate::models::t5::{T5Encoder, T5Tokenizer};
-use crate::models::vae::{AutoencoderKLCogVideoX, VaeConfig};
+use crate::models::vae::{AutoencoderKLCogVideoX, VaeConfig, VaeParts};
 use crate::pipeline::bundle::{Bundle, BundleOverrides};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
@@ -462,7 +462,12 @@ pub fn run(cfg: &PreprocessConfig, opts: &RunOptions) -> Result<RunReport> {
         } else {
             opts.dtype
         };
-        let vae = AutoencoderKLCogVideoX::load(&bundle.vae, vae_dtype, &opts.device)?;
+        let vae = AutoencoderKLCogVideoX::load_parts(
+            &bundle.vae,
+            vae_dtype,
+            &opts.device,
+            VaeParts::Encoder,
+        )?;
         let bar = if opts.progress {
             let b = indicatif::ProgressBar::new(idx.samples.len() as u64);
             b.set_style(

@@ -24,7 +24,7 @@ use crate::diffusion::{
 };
 use crate::models::t5::{encode_instructions, EmbeddingCache, EncodeOptions, T5Tokenizer};
 use crate::models::transformer::{DitInputs, RopeTables, Transformer};
-use crate::models::vae::AutoencoderKLCogVideoX;
+use crate::models::vae::{AutoencoderKLCogVideoX, VaeParts};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::time::Instant;
@@ -89,11 +89,19 @@ impl<'a> DitDenoiser<'a> {
         video: &Tensor,
         actions: &Tensor,
         t: usize,
+        action_t: usize,
         c: &Conditioning,
     ) -> Result<Prediction> {
         let dt = self.dit.dtype();
         let b = video.dim(0)?;
         let timestep = Tensor::full(t as f32, b, video.device())?;
+        // Async noising (`sample_async`): the action tokens get their own timestep; a shared
+        // one stays on the released single-timestep path.
+        let action_timestep = if action_t != t {
+            Some(Tensor::full(action_t as f32, b, video.device())?)
+        } else {
+            None
+        };
         let video_in = video.to_dtype(dt)?;
         let actions_in = actions.to_dtype(dt)?;
         let out = self.dit.forward(&DitInputs {
@@ -101,6 +109,7 @@ impl<'a> DitDenoiser<'a> {
             image_latents: Some(&c.image),
             encoder_hidden_states: &c.text,
             timestep: &timestep,
+            action_timestep: action_timestep.as_ref(),
             actions: Some(&actions_in),
             robot_ids: Some(&c.ids),
             rope: self.rope.as_ref(),
@@ -117,22 +126,16 @@ impl<'a> DitDenoiser<'a> {
 
 impl Denoiser for DitDenoiser<'_> {
     fn predict_v(&mut self, input: &ModelInput) -> Result<Prediction> {
-        if input.video_timestep != input.action_timestep {
-            return Err(Error::msg(format!(
-                "the VideoVLA DiT takes one timestep for video and actions; got video t={} and action t={}",
-                input.video_timestep, input.action_timestep
-            )));
-        }
         self.calls += 1;
         if let Some(p) = &self.progress {
             p.inc(1);
         }
-        let t = input.video_timestep;
+        let (t, ta) = (input.video_timestep, input.action_timestep);
         match input.branches {
-            Branches::Cond => self.forward(input.video, input.actions, t, &self.cond),
+            Branches::Cond => self.forward(input.video, input.actions, t, ta, &self.cond),
             Branches::UncondCond => {
                 let two = |x: &Tensor| Tensor::cat(&[x, x], 0);
-                self.forward(&two(input.video)?, &two(input.actions)?, t, &self.both)
+                self.forward(&two(input.video)?, &two(input.actions)?, t, ta, &self.both)
             }
         }
     }
@@ -329,14 +332,16 @@ pub fn predict(
     let text_ms = ms(t0);
 
     let t0 = Instant::now();
-    let vae = AutoencoderKLCogVideoX::load(&bundle.vae, vae_dtype(opts.dtype, dev), dev)?;
+    let vae_dt = vae_dtype(opts.dtype, dev);
+    let vae = AutoencoderKLCogVideoX::load_parts(&bundle.vae, vae_dt, dev, VaeParts::Encoder)?;
     let obs = observations(bundle, requests, dev)?;
     let frames = opts
         .latent_frames
         .unwrap_or_else(|| cfg.model.latent_frames());
     let noise = opts.noise.as_ref().map(|n| &n.observation);
     let image = image_latents(&vae, &obs, cfg.vae.scaling_factor, frames, noise, opts.seed)?;
-    let vae = if opts.decode { Some(vae) } else { None };
+    // The encoder is dropped before the DiT loads; imagine loads the decoder after the DiT is gone.
+    drop(vae);
     let vae_encode_ms = ms(t0);
 
     let t0 = Instant::now();
@@ -347,13 +352,15 @@ pub fn predict(
 
     // Imagine: decode the latents (the VAE batches latent frames as the released code does).
     let t0 = Instant::now();
-    let video = match vae {
-        Some(vae) => {
+    let video = match opts.decode {
+        true => {
+            let vae =
+                AutoencoderKLCogVideoX::load_parts(&bundle.vae, vae_dt, dev, VaeParts::Decoder)?;
             let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?
                 .to_dtype(vae.dtype())?;
             Some(vae.decode(&z)?.to_dtype(DType::F32)?)
         }
-        None => None,
+        false => None,
     };
     let vae_decode_ms = if video.is_some() { ms(t0) } else { 0.0 };
     Ok(PredictOutput {

@@ -7,7 +7,7 @@
 
 use crate::data::image::Rgb8;
 use crate::models::transformer::Transformer;
-use crate::models::vae::AutoencoderKLCogVideoX;
+use crate::models::vae::{AutoencoderKLCogVideoX, VaeParts};
 use crate::pipeline::norm::NormStatsFile;
 use crate::pipeline::{self, observation_tensor, Bundle, PredictOptions};
 use crate::{Error, Result};
@@ -94,7 +94,13 @@ impl LoadedPolicy {
         opts.progress = false;
         opts.decode = false;
         let dev = opts.device.clone();
-        let vae = AutoencoderKLCogVideoX::load(&bundle.vae, vae_dtype(opts.dtype, &dev), &dev)?;
+        // The server never decodes: encoder only.
+        let vae = AutoencoderKLCogVideoX::load_parts(
+            &bundle.vae,
+            vae_dtype(opts.dtype, &dev),
+            &dev,
+            VaeParts::Encoder,
+        )?;
         let dit = pipeline::load_dit(&bundle, opts.dtype, &dev)?;
         let stats = bundle
             .norm_stats

@@ -13,7 +13,7 @@ use crate::config::Config;
 use crate::data::transforms::ActionOrder;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Recipes shipped in `configs/` (name, JSON text), so `--config demo` works anywhere.
 pub const RECIPES: &[(&str, &str)] = &[
@@ -178,6 +178,11 @@ pub struct DataSection {
     /// T5 embedding cache directory (one file per instruction; default: in memory only).
     #[serde(default)]
     pub text_cache: Option<String>,
+    /// A `videovla preprocess` cache directory: training windows (their VAE posterior, T5
+    /// embedding and actions) come from it instead of being encoded on the fly; its VAE, T5,
+    /// window and norm stats must match the recipe. Validation stays on the fly.
+    #[serde(default)]
+    pub latent_cache: Option<PathBuf>,
 }
 
 /// Which latent of the VAE posterior the trainer uses.
@@ -606,16 +611,6 @@ impl TrainConfig {
                 format!("a checkpoint path (init.from = {:?})", self.init.from),
             ));
         }
-        if self.objective.timestep_sync == SyncArg::Async {
-            // The DiT has one timestep embedding shared by both streams (released
-            // `DiffusionTransformer_withact`), so independent t per stream has no input.
-            return Err(Error::field(
-                "objective.timestep_sync",
-                "async",
-                "\"sync\": the DiT takes one timestep for video and actions (async training needs a \
-                 per-stream timestep embedding, not built)",
-            ));
-        }
         for (k, v) in [
             ("objective.text_dropout", self.objective.text_dropout),
             ("objective.image_dropout", self.objective.image_dropout),
@@ -689,10 +684,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("lrr") && e.contains("lr"), "{e}");
-        let e = TrainConfig::load("demo", &["objective.timestep_sync=async".into()])
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("timestep_sync"), "{e}");
+        // Async noising trains: the DiT takes a separate action timestep.
+        let r = TrainConfig::load("demo", &["objective.timestep_sync=async".into()]).unwrap();
+        assert_eq!(r.objective.timestep_sync, SyncArg::Async);
         let e = TrainConfig::load("demo", &["data.window.action_chunk=4".into()])
             .unwrap_err()
             .to_string();

@@ -8,6 +8,11 @@
 //! dropout, timesteps, ε, VAE posterior samples) from generators seeded by (seed, s, j). So the
 //! state to resume is the weights, the AdamW moments, the step and the NaN counters, and a
 //! resumed run reproduces the uninterrupted one bit for bit (same device and thread count).
+//!
+//! With `data.latent_cache` the training samples come from a `videovla preprocess` cache
+//! ([`LatentCache`]): the (seed, k) draw picks a cached training-split window, x0 is its cached
+//! posterior drawn by the same rule, and the image condition is its first latent frame (no pixel
+//! augmentation). Validation stays on the fly.
 
 use super::checkpoint::{self, CheckpointData, TrainerState};
 use super::config::{InitFrom, Precision, TrainConfig};
@@ -15,6 +20,7 @@ use super::metrics::{MetricsLog, TrainRecord, ValRecord};
 use super::optim::{clip_grad_norm, global_norm, AdamW, AdamWParams, GradAccum};
 use super::params::{fresh_tensor, TrainParams};
 use crate::config::Config;
+use crate::data::latent_cache::{component_fingerprint, sha256_hex, LatentCache, LatentSample};
 use crate::data::registry::Registry;
 use crate::data::rlds::{Episode, ReadOptions};
 use crate::data::source::OpenedDataset;
@@ -30,7 +36,7 @@ use crate::models::transformer::{
     expected_shapes, load::read_state_dict, load::validate_and_fill, DitInputs, LoadOptions,
     Objective, Transformer,
 };
-use crate::models::vae::AutoencoderKLCogVideoX;
+use crate::models::vae::{AutoencoderKLCogVideoX, DiagonalGaussian, VaeParts};
 use crate::pipeline::{resolve_source, Component, DitDenoiser};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
@@ -127,6 +133,15 @@ struct Data {
     stats: NormStats,
     spec: WindowSpec,
     text: HashMap<String, Tensor>,
+    /// Training samples from `data.latent_cache` (validation stays on the fly).
+    latent: Option<CachedSamples>,
+}
+
+/// The training samples of a latent cache: the cache and, per entry of `Data::sets`, the
+/// indices of its cached windows whose episode is in that dataset's training split.
+struct CachedSamples {
+    cache: LatentCache,
+    per_set: Vec<Vec<usize>>,
 }
 
 impl Data {
@@ -202,6 +217,37 @@ impl Data {
             .ok_or_else(|| Error::msg(format!("{} episode {e}: no window at {t}", s.name)))
     }
 
+    /// Cached sample for a (seeded) draw: a dataset by weight among those with cached
+    /// training windows, then a window uniformly.
+    fn cached_sample(&self, seed: u64) -> Result<LatentSample> {
+        let c = self
+            .latent
+            .as_ref()
+            .ok_or_else(|| Error::msg("no latent cache"))?;
+        let mut r = Rng::new(seed);
+        let u = r.uniform();
+        let w: Vec<f64> = self
+            .sets
+            .iter()
+            .zip(&c.per_set)
+            .map(|(s, l)| if l.is_empty() { 0.0 } else { s.weight })
+            .collect();
+        let total: f64 = w.iter().sum();
+        let mut acc = 0.0;
+        let mut d = w.iter().rposition(|&x| x > 0.0).unwrap_or(0);
+        for (i, x) in w.iter().enumerate() {
+            if *x > 0.0 {
+                acc += x / total;
+                if u < acc {
+                    d = i;
+                    break;
+                }
+            }
+        }
+        let list = &c.per_set[d];
+        c.cache.get(list[r.range(0, list.len())])
+    }
+
     fn text(&self, instr: &str) -> Result<&Tensor> {
         self.text
             .get(instr)
@@ -211,8 +257,10 @@ impl Data {
 
 /// A batch ready for the objective.
 struct Batch {
-    /// `[B, F, 3, H, W]` frames in [-1, 1].
-    frames: Tensor,
+    /// `[B, F, 3, H, W]` frames in [-1, 1] (None for a batch from the latent cache).
+    frames: Option<Tensor>,
+    /// `[B, 2C, F', h, w]` cached VAE posterior moments (mean, then log-variance; unscaled).
+    moments: Option<Tensor>,
     actions: Tensor,
     text: Tensor,
     /// (dataset, episode, start step) per sample: the key of the latent memo.
@@ -233,12 +281,41 @@ fn make_batch(data: &Data, windows: Vec<Window>, dev: &Device) -> Result<Batch> 
         .map(|w| data.text(&w.instruction).cloned())
         .collect::<Result<Vec<_>>>()?;
     Ok(Batch {
-        frames: Tensor::stack(&frames, 0)?,
+        frames: Some(Tensor::stack(&frames, 0)?),
+        moments: None,
         actions: Tensor::stack(&actions, 0)?,
         text: Tensor::stack(&text, 0)?.to_device(dev)?,
         keys: windows
             .iter()
             .map(|w| (w.dataset.clone(), w.episode, w.step))
+            .collect(),
+    })
+}
+
+impl Batch {
+    fn frames(&self) -> Result<&Tensor> {
+        self.frames
+            .as_ref()
+            .ok_or_else(|| Error::msg("a latent-cache batch has no pixel frames"))
+    }
+}
+
+/// A batch of latent-cache samples: moments, text embeddings and normalised actions as stored.
+fn make_cached_batch(samples: &[LatentSample], dev: &Device) -> Result<Batch> {
+    let moments = samples
+        .iter()
+        .map(|s| Ok(Tensor::cat(&[&s.video_mean, &s.video_logvar], 0)?))
+        .collect::<Result<Vec<_>>>()?;
+    let actions: Vec<Tensor> = samples.iter().map(|s| s.actions.clone()).collect();
+    let text: Vec<Tensor> = samples.iter().map(|s| s.text_embedding.clone()).collect();
+    Ok(Batch {
+        frames: None,
+        moments: Some(Tensor::stack(&moments, 0)?.to_device(dev)?),
+        actions: Tensor::stack(&actions, 0)?.to_device(dev)?,
+        text: Tensor::stack(&text, 0)?.to_device(dev)?,
+        keys: samples
+            .iter()
+            .map(|s| (s.meta.dataset.clone(), s.meta.episode, s.meta.step))
             .collect(),
     })
 }
@@ -431,9 +508,163 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
             stats,
             spec,
             text: HashMap::new(),
+            latent: None,
         },
         instructions,
     ))
+}
+
+/// Opens `data.latent_cache` and checks that it was built for this recipe: the VAE and T5
+/// (fingerprints), the text length, the window (frames, stride, chunk, action order, latent
+/// shape) and the norm stats of its datasets. A mismatch is an error naming the recipe field and
+/// both values. Only windows of training-split episodes are drawn.
+fn open_cache(
+    r: &TrainConfig,
+    data: &Data,
+    comps: &Components,
+    dir: &Path,
+) -> Result<CachedSamples> {
+    let cache = LatentCache::open(dir)?;
+    let idx = cache.index();
+    let refuse = |field: &str, recipe: &str, cached: &str| {
+        Error::msg(format!(
+            "data.latent_cache {}: {field} is {recipe} in the recipe but {cached} in the cache \
+             (rebuild the cache with `videovla preprocess` or change the recipe)",
+            dir.display()
+        ))
+    };
+    let check = |field: &str, recipe: String, cached: String| -> Result<()> {
+        if recipe == cached {
+            Ok(())
+        } else {
+            Err(refuse(field, &recipe, &cached))
+        }
+    };
+    // Components are compared by fingerprint (the cache may have been built elsewhere).
+    for (field, path, id) in [
+        ("config.vae.source", &comps.vae, &idx.vae),
+        ("config.text.source", &comps.text_encoder, &idx.text_encoder),
+    ] {
+        let fp = component_fingerprint(path)?;
+        if fp != id.fingerprint {
+            return Err(refuse(
+                field,
+                &format!("{} (fingerprint {fp})", path.display()),
+                &format!("{} (fingerprint {})", id.path, id.fingerprint),
+            ));
+        }
+    }
+    let spec = &data.spec;
+    let cached_window: Option<WindowSpec> = idx
+        .config
+        .get("window")
+        .cloned()
+        .and_then(|w| serde_json::from_value(w).ok());
+    let defaults = WindowSpec::default();
+    let cw = cached_window.as_ref().unwrap_or(&defaults);
+    let s = &idx.shapes;
+    let m = &r.config.model;
+    let pairs: [(&str, String, String); 8] = [
+        (
+            "config.text.max_length",
+            r.config.text.max_length.to_string(),
+            s.text.first().map_or("?".into(), |x| x.to_string()),
+        ),
+        (
+            "config.model.sample_frames",
+            spec.num_frames.to_string(),
+            s.frames.to_string(),
+        ),
+        (
+            "data.window.action_chunk",
+            spec.action_chunk.to_string(),
+            s.actions.first().map_or("?".into(), |x| x.to_string()),
+        ),
+        (
+            "data.window.frame_stride",
+            spec.frame_stride.to_string(),
+            cw.frame_stride.to_string(),
+        ),
+        (
+            "data.window.action_order",
+            format!("{:?}", spec.action_order),
+            format!("{:?}", cw.action_order),
+        ),
+        (
+            "config.vae.latent_channels",
+            r.config.vae.latent_channels.to_string(),
+            s.latent.first().map_or("?".into(), |x| x.to_string()),
+        ),
+        (
+            "config.model.sample_height",
+            m.sample_height.to_string(),
+            s.latent.get(2).map_or("?".into(), |x| x.to_string()),
+        ),
+        (
+            "config.model.sample_width",
+            m.sample_width.to_string(),
+            s.latent.get(3).map_or("?".into(), |x| x.to_string()),
+        ),
+    ];
+    for (field, a, b) in pairs {
+        check(field, a, b)?;
+    }
+    // The cache's norm stats are those of its datasets, hashed as `videovla preprocess` does.
+    let names: BTreeSet<&str> = idx.samples.iter().map(|x| x.dataset.as_str()).collect();
+    let mut used = NormStats::new();
+    for n in &names {
+        let set = data.sets.iter().find(|s| s.ds.name == *n).ok_or_else(|| {
+            Error::msg(format!(
+                "data.latent_cache {}: holds dataset `{n}`, which the recipe's data.datasets do not list",
+                dir.display()
+            ))
+        })?;
+        if let Some(st) = data.stats.get(&set.stats_key) {
+            used.insert(n.to_string(), st.clone());
+        }
+    }
+    let bytes = serde_json::to_vec(&used).map_err(|e| Error::msg(e.to_string()))?;
+    let hash = sha256_hex(&bytes)[..16].to_string();
+    check(
+        "data.norm_stats",
+        format!("norm-stats hash {hash}"),
+        format!("norm-stats hash {}", idx.norm_stats_hash),
+    )?;
+    if (r.config.vae.scaling_factor - idx.scaling_factor).abs() > f64::EPSILON {
+        tracing::info!(
+            "data.latent_cache: the cache's VAE scaling_factor is {}, the recipe's \
+             config.vae.scaling_factor {} scales the (unscaled) cached posterior",
+            idx.scaling_factor,
+            r.config.vae.scaling_factor
+        );
+    }
+    let per_set: Vec<Vec<usize>> = data
+        .sets
+        .iter()
+        .map(|set| {
+            idx.samples
+                .iter()
+                .enumerate()
+                .filter(|(_, x)| x.dataset == set.ds.name && set.train.contains(&x.episode))
+                .map(|(i, _)| i)
+                .collect()
+        })
+        .collect();
+    let n: usize = per_set.iter().map(Vec::len).sum();
+    if n == 0 {
+        return Err(Error::msg(format!(
+            "data.latent_cache {}: none of its {} windows is from a training-split episode",
+            dir.display(),
+            idx.samples.len()
+        )));
+    }
+    tracing::info!(
+        "data.latent_cache {}: training on {n} of its {} windows (the rest are held out or \
+         from datasets not in the mixture); validation is encoded on the fly",
+        dir.display(),
+        idx.samples.len()
+    );
+    Ok(CachedSamples { cache, per_set })
 }
 
 /// Initial DiT state dict (f32) per `init`; names missing from the checkpoint but allowed are
@@ -545,11 +776,22 @@ impl Run<'_> {
         )
     }
 
-    fn draw(&self, post: &crate::models::vae::DiagonalGaussian, seed: u64) -> Result<Tensor> {
+    fn draw(&self, post: &DiagonalGaussian, seed: u64) -> Result<Tensor> {
         Ok(match self.r.data.vae_posterior {
             super::config::Posterior::Sample => post.sample(seed)?,
             super::config::Posterior::Mode => post.mode().clone(),
         })
+    }
+
+    /// Posterior draw (`data.vae_posterior`) x scaling of cached moments `[B, 2C, F, h, w]`, as
+    /// `[B, F, C, h, w]`: the rule of [`Self::encode_video`] without the encoder.
+    fn scaled_draw(&self, moments: &Tensor, seed: u64) -> Result<Tensor> {
+        let post = DiagonalGaussian::from_moments(moments)?;
+        let z = self.draw(&post, seed)?;
+        Ok(
+            (z.to_dtype(DType::F32)? * self.r.config.vae.scaling_factor)?
+                .permute((0, 2, 1, 3, 4))?,
+        )
     }
 
     /// Posterior sample x scaling of each window's frames, `[B, F', C, h, w]`. The frozen
@@ -563,7 +805,7 @@ impl Run<'_> {
                 Some(m) => m,
                 None => {
                     let x = b
-                        .frames
+                        .frames()?
                         .narrow(0, i, 1)?
                         .permute((0, 2, 1, 3, 4))?
                         .to_dtype(self.vae.dtype())?;
@@ -577,7 +819,7 @@ impl Run<'_> {
             };
             ms.push(m);
         }
-        let post = crate::models::vae::DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
+        let post = DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
         let z = self.draw(&post, seed)?;
         Ok(
             (z.to_dtype(DType::F32)? * self.r.config.vae.scaling_factor)?
@@ -589,9 +831,12 @@ impl Run<'_> {
     /// and image dropout as the release; off for validation).
     fn loss(&self, dit: &Transformer, b: &Batch, seed: u64, train: bool) -> Result<StepLoss> {
         let mut noise = NoiseSource::seeded(seed);
-        let bs = b.frames.dim(0)?;
+        let bs = b.actions.dim(0)?;
         let frames_needed = self.latent_frames();
-        let mut x0 = self.encode_video(b, mix(&[seed, POSTERIOR_SALT, 0]))?;
+        let mut x0 = match &b.moments {
+            Some(m) => self.scaled_draw(m, mix(&[seed, POSTERIOR_SALT, 0]))?,
+            None => self.encode_video(b, mix(&[seed, POSTERIOR_SALT, 0]))?,
+        };
         if x0.dim(1)? > frames_needed {
             x0 = x0.narrow(1, 0, frames_needed)?;
         }
@@ -600,13 +845,20 @@ impl Run<'_> {
         } else {
             b.text.clone()
         };
-        let obs = b.frames.narrow(1, 0, 1)?;
-        let obs = if train && self.r.objective.augment_observation {
-            self.objective.augment_observation(&obs, &mut noise)?
-        } else {
-            obs
+        let img = match &b.moments {
+            // The causal VAE's first latent frame depends on pixel frame 0 alone, so it is the
+            // observation's latent; pixel noise (`augment_observation`) cannot apply to it.
+            Some(m) => self.scaled_draw(&m.narrow(2, 0, 1)?, mix(&[seed, POSTERIOR_SALT, 1]))?,
+            None => {
+                let obs = b.frames()?.narrow(1, 0, 1)?;
+                let obs = if train && self.r.objective.augment_observation {
+                    self.objective.augment_observation(&obs, &mut noise)?
+                } else {
+                    obs
+                };
+                self.encode(&obs, mix(&[seed, POSTERIOR_SALT, 1]))?
+            }
         };
-        let img = self.encode(&obs, mix(&[seed, POSTERIOR_SALT, 1]))?;
         let img = if train {
             self.objective
                 .image_condition(&img, frames_needed, &mut noise)?
@@ -618,6 +870,13 @@ impl Run<'_> {
         let nb = self.objective.noise(&x0, &b.actions, &mut noise)?;
         let ts: Vec<f32> = nb.video_timesteps.iter().map(|&t| t as f32).collect();
         let ts = Tensor::from_vec(ts, bs, self.dev)?;
+        // `timestep_sync = async`: the action tokens take their own t (DitInputs::action_timestep).
+        let tas = if nb.action_timesteps != nb.video_timesteps {
+            let ta: Vec<f32> = nb.action_timesteps.iter().map(|&t| t as f32).collect();
+            Some(Tensor::from_vec(ta, bs, self.dev)?)
+        } else {
+            None
+        };
         let ids = Tensor::full(self.r.data.robot_id, bs, self.dev)?;
         let c = self.compute;
         let out = dit.forward(&DitInputs {
@@ -625,6 +884,7 @@ impl Run<'_> {
             image_latents: Some(&img.to_dtype(c)?),
             encoder_hidden_states: &text.to_dtype(c)?,
             timestep: &ts,
+            action_timestep: tas.as_ref(),
             actions: Some(&nb.actions.to_dtype(c)?),
             robot_ids: Some(&ids),
             rope: None,
@@ -663,7 +923,7 @@ impl Run<'_> {
             let b = make_batch(data, chunk.to_vec(), self.dev)?;
             let bs = chunk.len();
             let frames = self.latent_frames();
-            let obs = b.frames.narrow(1, 0, 1)?;
+            let obs = b.frames()?.narrow(1, 0, 1)?;
             let img = self.encode(&obs, mix(&[seed, POSTERIOR_SALT, ci as u64]))?;
             let (_, _, c, lh, lw) = img.dims5()?;
             let img = if frames > 1 {
@@ -877,8 +1137,18 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
         }
         tracing::info!("{} instructions encoded", texts.len());
     }
+    if let Some(dir) = &r.data.latent_cache {
+        data.latent = Some(open_cache(&r, &data, &comps, dir)?);
+        if r.objective.augment_observation {
+            tracing::warn!(
+                "data.latent_cache: the image condition is the cached first latent frame, so \
+                 objective.augment_observation (pixel noise on the observation) is not applied"
+            );
+        }
+    }
     let vae_dtype = if dev.is_cpu() { DType::F32 } else { compute };
-    let vae = AutoencoderKLCogVideoX::load(&comps.vae, vae_dtype, dev)?;
+    // Training only encodes: the decoder is never built.
+    let vae = AutoencoderKLCogVideoX::load_parts(&comps.vae, vae_dtype, dev, VaeParts::Encoder)?;
     let mut objective = TrainingObjective::from_config(&r.config.diffusion)?;
     objective.video_loss_weight = match r.config.model.objective {
         Objective::Joint => r.objective.video_loss_weight,
@@ -887,6 +1157,10 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
         Objective::NoVideoLoss | Objective::ActionOnly => 0.0,
     };
     objective.action_loss_weight = r.objective.action_loss_weight;
+    objective.sync = match r.objective.timestep_sync {
+        super::config::SyncArg::Sync => crate::diffusion::TimestepSync::Sync,
+        super::config::SyncArg::Async => crate::diffusion::TimestepSync::Async,
+    };
     objective.text_dropout = r.objective.text_dropout;
     objective.image_dropout = r.objective.image_dropout;
     let init = initial_state(
@@ -976,7 +1250,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
         // that for its VAE); say what this VAE and scaling give.
         let w = data.window(mix(&[r.seed, SAMPLE_SALT, 0]), false)?;
         let b = make_batch(&data, vec![w], dev)?;
-        let z = run.encode(&b.frames, 0)?;
+        let z = run.encode(b.frames()?, 0)?;
         let std = scalar(&z.flatten_all()?.var(0)?)?.sqrt();
         let mean = mean_f64(&z)?;
         tracing::info!(
@@ -1055,14 +1329,25 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
         let mut sums = (0.0, 0.0, 0.0);
         let mut finite = true;
         for micro in 0..r.grad_accum {
-            let windows: Vec<Window> = (0..r.batch_size)
-                .map(|_| {
-                    let k = state.samples_drawn;
-                    state.samples_drawn += 1;
-                    data.window(mix(&[r.seed, SAMPLE_SALT, k]), false)
-                })
-                .collect::<Result<_>>()?;
-            let b = make_batch(&data, windows, dev)?;
+            let b = if data.latent.is_some() {
+                let samples: Vec<LatentSample> = (0..r.batch_size)
+                    .map(|_| {
+                        let k = state.samples_drawn;
+                        state.samples_drawn += 1;
+                        data.cached_sample(mix(&[r.seed, SAMPLE_SALT, k]))
+                    })
+                    .collect::<Result<_>>()?;
+                make_cached_batch(&samples, dev)?
+            } else {
+                let windows: Vec<Window> = (0..r.batch_size)
+                    .map(|_| {
+                        let k = state.samples_drawn;
+                        state.samples_drawn += 1;
+                        data.window(mix(&[r.seed, SAMPLE_SALT, k]), false)
+                    })
+                    .collect::<Result<_>>()?;
+                make_batch(&data, windows, dev)?
+            };
             let l = run.loss(
                 &dit,
                 &b,

@@ -107,6 +107,9 @@ pub fn timestep_embedding(t: &Tensor, dim: usize, flip: bool, shift: f64) -> Res
     }
 }
 
+const NO_ACTION_TOKENS_FOR_TIMESTEP: &str =
+    "transformer input `action_timestep` given but the model has no action tokens";
+
 /// `CogVideoXLayerNormZero`: SiLU -> Linear(time -> 6D) chunks
 /// `[shift, scale, gate, enc_shift, enc_scale, enc_gate]`; one LayerNorm shared by both streams.
 #[derive(Debug, Clone)]
@@ -125,16 +128,50 @@ impl LayerNormZero {
     }
 
     /// Returns (h_normed, e_normed, gate, enc_gate), gates `[B, 1, D]`.
+    ///
+    /// `action` = (action time embedding, video token count) for asynchronous noising: the
+    /// `h` tokens after the first `n` (the action tokens) take shift/scale/gate from the same
+    /// `linear` applied to the action embedding (no new parameters; per-group modulation of the
+    /// "img" stream), and the gate becomes per token `[B, N + K, D]`. None = diffusers
+    /// `CogVideoXLayerNormZero.forward` exactly (one modulation for all `h` tokens).
     fn forward(
         &self,
         h: &Tensor,
         e: &Tensor,
         temb: &Tensor,
+        action: Option<(&Tensor, usize)>,
     ) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
         let m = self.linear.forward(&silu(temb)?)?.chunk(6, 1)?;
-        let hn = modulate(&self.norm.forward(h)?, &m[0], &m[1])?;
+        let (hn, gate) = match action {
+            None => (
+                modulate(&self.norm.forward(h)?, &m[0], &m[1])?,
+                m[2].unsqueeze(1)?,
+            ),
+            Some((atemb, n)) => {
+                let ma = self.linear.forward(&silu(atemb)?)?.chunk(6, 1)?;
+                let (b, s, d) = h.dims3()?;
+                let k = s - n;
+                // LayerNorm is per token, so normalising once and splitting is exact.
+                let hn = self.norm.forward(h)?;
+                let hn = Tensor::cat(
+                    &[
+                        modulate(&hn.narrow(1, 0, n)?, &m[0], &m[1])?,
+                        modulate(&hn.narrow(1, n, k)?, &ma[0], &ma[1])?,
+                    ],
+                    1,
+                )?;
+                let gate = Tensor::cat(
+                    &[
+                        m[2].unsqueeze(1)?.broadcast_as((b, n, d))?,
+                        ma[2].unsqueeze(1)?.broadcast_as((b, k, d))?,
+                    ],
+                    1,
+                )?;
+                (hn, gate)
+            }
+        };
         let en = modulate(&self.norm.forward(e)?, &m[3], &m[4])?;
-        Ok((hn, en, m[2].unsqueeze(1)?, m[5].unsqueeze(1)?))
+        Ok((hn, en, gate, m[5].unsqueeze(1)?))
     }
 }
 
@@ -296,20 +333,21 @@ impl Block {
         &self,
         h: &Tensor,
         e: &Tensor,
-        temb: &Tensor,
+        (temb, action_temb): (&Tensor, Option<&Tensor>),
         lay: Layout,
         rope: Option<&RopeTables>,
         mask: Option<&Tensor>,
     ) -> Result<(Tensor, Tensor)> {
         let l = lay.text;
-        let (hn, en, gate, egate) = self.norm1.forward(h, e, temb)?;
+        let action = action_temb.map(|t| (t, lay.video));
+        let (hn, en, gate, egate) = self.norm1.forward(h, e, temb, action)?;
         let a = self
             .attn1
             .forward(&Tensor::cat(&[&en, &hn], 1)?, lay, rope, mask)?;
         let n = a.dim(1)? - l;
         let h = (h + a.narrow(1, l, n)?.broadcast_mul(&gate)?)?;
         let e = (e + a.narrow(1, 0, l)?.broadcast_mul(&egate)?)?;
-        let (hn, en, gate, egate) = self.norm2.forward(&h, &e, temb)?;
+        let (hn, en, gate, egate) = self.norm2.forward(&h, &e, temb, action)?;
         let f = self.ff.forward(&Tensor::cat(&[&en, &hn], 1)?)?;
         let h = (h + f.narrow(1, l, n)?.broadcast_mul(&gate)?)?;
         let e = (e + f.narrow(1, 0, l)?.broadcast_mul(&egate)?)?;
@@ -372,6 +410,11 @@ pub struct DitInputs<'a> {
     pub encoder_hidden_states: &'a Tensor,
     /// Diffusion timestep per sample `[B]` (any numeric dtype; the integer DDPM t, not sigma).
     pub timestep: &'a Tensor,
+    /// Asynchronous noising (paper "Asynchronous noising and inference"): the action tokens'
+    /// timestep `[B]`. Its embedding (same `time_proj`/`time_embedding`) drives the action
+    /// tokens' adaLN modulation in every block and the action head; text/video keep `timestep`.
+    /// No new parameters. None = the released shared timestep (bit-identical).
+    pub action_timestep: Option<&'a Tensor>,
     /// Noisy actions `[B, K, action_dim]` (required when the config has action tokens).
     pub actions: Option<&'a Tensor>,
     /// Robot ids `[B]` (integer); None leaves the robot embedding out (as a direct released
@@ -392,6 +435,7 @@ impl<'a> DitInputs<'a> {
             image_latents: None,
             encoder_hidden_states,
             timestep,
+            action_timestep: None,
             actions: None,
             robot_ids: None,
             rope: None,
@@ -625,17 +669,21 @@ impl Transformer {
         let (gh, gw) = (hh / p, ww / p);
         let n = f * gh * gw;
 
-        // 1. time embedding (sinusoid in f32, cast to the model dtype as diffusers does).
-        let t_emb = timestep_embedding(
-            inp.timestep,
-            cfg.inner_dim(),
-            cfg.flip_sin_to_cos,
-            cfg.freq_shift as f64,
-        )?
-        .to_dtype(dt)?;
-        let temb = self
-            .time_linear_2
-            .forward(&silu(&self.time_linear_1.forward(&t_emb)?)?)?;
+        // 1. time embedding (diffusers `CogVideoXTransformer3DModel.forward`: `time_proj` then
+        // `time_embedding`; sinusoid in f32, cast to the model dtype as diffusers does).
+        let embed_time = |t: &Tensor| -> Result<Tensor> {
+            let t_emb = timestep_embedding(
+                t,
+                cfg.inner_dim(),
+                cfg.flip_sin_to_cos,
+                cfg.freq_shift as f64,
+            )?
+            .to_dtype(dt)?;
+            Ok(self
+                .time_linear_2
+                .forward(&silu(&self.time_linear_1.forward(&t_emb)?)?)?)
+        };
+        let temb = embed_time(inp.timestep)?;
 
         // 2. patch embedding: text first, then video (t, h, w) row-major.
         let txt = self.text_proj.forward(&enc.to_dtype(dt)?)?;
@@ -718,6 +766,15 @@ impl Transformer {
             video: n,
             action: k,
         };
+        // Asynchronous noising: the action tokens' own time embedding (same MLP).
+        let action_temb = match inp.action_timestep {
+            Some(_) if k == 0 => return Err(Error::msg(NO_ACTION_TOKENS_FOR_TIMESTEP)),
+            Some(at) => {
+                Self::check_input("action_timestep", at, &[Some(b)])?;
+                Some(embed_time(at)?)
+            }
+            None => None,
+        };
 
         // 3. RoPE tables: given, cached for the configured grid, or built for this grid.
         let built;
@@ -747,7 +804,14 @@ impl Transformer {
 
         let mut e = e;
         for blk in &self.blocks {
-            (h, e) = blk.forward(&h, &e, &temb, lay, rope, mask.as_ref())?;
+            (h, e) = blk.forward(
+                &h,
+                &e,
+                (&temb, action_temb.as_ref()),
+                lay,
+                rope,
+                mask.as_ref(),
+            )?;
         }
         let h = self.norm_final.forward(&h)?;
 
@@ -759,7 +823,10 @@ impl Transformer {
             .permute(vec![0, 1, 4, 2, 5, 3, 6])?
             .reshape((b, f, co, hh, ww))?;
         let action = match &self.action {
-            Some(am) => Some(am.head.forward(&h.narrow(1, n, k)?, &temb)?),
+            Some(am) => Some(
+                am.head
+                    .forward(&h.narrow(1, n, k)?, action_temb.as_ref().unwrap_or(&temb))?,
+            ),
             None => None,
         };
         Ok(DitOutput { video, action })
@@ -964,6 +1031,124 @@ mod tests {
         inp.robot_ids = Some(&bad);
         let e = m.forward(&inp).unwrap_err().to_string();
         assert!(e.contains("robot_ids") && e.contains("100"), "{e}");
+    }
+
+    /// `run` with the action tokens on their own timestep (async noising).
+    fn run_async(m: &Transformer, io: &Io, ta: &Tensor) -> DitOutput {
+        let mut inp = DitInputs::new(&io.x, &io.txt, &io.t);
+        inp.image_latents = Some(&io.img);
+        inp.actions = Some(&io.a);
+        inp.robot_ids = Some(&io.ids);
+        inp.action_timestep = Some(ta);
+        m.forward(&inp).unwrap()
+    }
+
+    #[test]
+    fn action_timestep_equal_to_timestep_is_the_shared_path() {
+        let cfg = tiny(6);
+        let (m, _vm) = build(&cfg);
+        let io = io(&cfg);
+        let o = run(&m, &io, &io.x, &io.img, &io.a);
+        let oa = run_async(&m, &io, &io.t);
+        assert_eq!(diff(&o.video, &oa.video), 0.0);
+        assert_eq!(
+            diff(o.action.as_ref().unwrap(), oa.action.as_ref().unwrap()),
+            0.0
+        );
+    }
+
+    #[test]
+    fn action_timestep_drives_only_the_action_tokens() {
+        let ta = Tensor::new(&[3f32, 700.0], &Device::Cpu).unwrap();
+        // Bidirectional: the action modulation and head change the actions directly and the
+        // video only through attention to the action tokens.
+        let cfg = tiny(6);
+        let (m, _vm) = build(&cfg);
+        let io = io(&cfg);
+        let o = run(&m, &io, &io.x, &io.img, &io.a);
+        let oa = run_async(&m, &io, &ta);
+        assert!(diff(o.action.as_ref().unwrap(), oa.action.as_ref().unwrap()) > 1e-4);
+        assert!(diff(&o.video, &oa.video) > 1e-4);
+        // Causal: text/video never attend to action keys, so the video is exactly unchanged.
+        let mut cfg = tiny(6);
+        cfg.attention = AttentionMode::Causal;
+        let (m, _vm) = build(&cfg);
+        let o = run(&m, &io, &io.x, &io.img, &io.a);
+        let oa = run_async(&m, &io, &ta);
+        assert_eq!(
+            diff(&o.video, &oa.video),
+            0.0,
+            "video saw the action timestep"
+        );
+        assert!(diff(o.action.as_ref().unwrap(), oa.action.as_ref().unwrap()) > 1e-4);
+        // Bad shape / no action tokens are errors.
+        let mut inp = DitInputs::new(&io.x, &io.txt, &io.t);
+        inp.image_latents = Some(&io.img);
+        inp.actions = Some(&io.a);
+        let one = Tensor::new(&[3f32], &Device::Cpu).unwrap();
+        inp.action_timestep = Some(&one);
+        let e = m.forward(&inp).unwrap_err().to_string();
+        assert!(e.contains("action_timestep"), "{e}");
+        let (m0, _vm0) = build(&tiny(0));
+        let mut inp = DitInputs::new(&io.x, &io.txt, &io.t);
+        inp.image_latents = Some(&io.img);
+        inp.action_timestep = Some(&ta);
+        let e = m0.forward(&inp).unwrap_err().to_string();
+        assert!(e.contains("action_timestep"), "{e}");
+    }
+
+    /// One `TimestepSync::Async` training step through `TrainingObjective::step` and the
+    /// pipeline's `DitDenoiser` (which passes the action timestep): finite loss and gradients,
+    /// including the shared adaLN linear and the action head's.
+    #[test]
+    fn async_training_step_has_finite_loss_and_grads() {
+        use crate::diffusion::{NoiseSource, TimestepSync, TrainingObjective};
+        let cfg = tiny(6);
+        let (m, vm) = build(&cfg);
+        let io = io(&cfg);
+        let one = |t: &Tensor| t.narrow(0, 0, 1).unwrap();
+        let mut den = crate::pipeline::DitDenoiser::new(
+            &m,
+            &one(&io.txt),
+            &one(&io.img),
+            &one(&io.ids),
+            None,
+            None,
+        )
+        .unwrap();
+        let mut obj =
+            TrainingObjective::from_config(&crate::config::DiffusionSection::default()).unwrap();
+        obj.sync = TimestepSync::Async;
+        let mut noise = NoiseSource::seeded(7);
+        let (l, nb) = obj
+            .step(&mut den, &one(&io.x), &one(&io.a), &mut noise)
+            .unwrap();
+        assert_ne!(
+            nb.video_timesteps, nb.action_timesteps,
+            "seed 7 draws equal t"
+        );
+        let total = l.total.to_scalar::<f32>().unwrap();
+        assert!(total.is_finite() && total > 0.0, "loss {total}");
+        let g = l.total.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for name in [
+            "transformer_blocks.0.norm1.linear.weight",
+            "transformer_blocks.1.norm2.linear.weight",
+            "action_norm_out.linear.weight",
+            "time_embedding.linear_1.weight",
+        ] {
+            let gr = g
+                .get(data[name].as_tensor())
+                .unwrap_or_else(|| panic!("no grad for {name}"));
+            let s = gr
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(s.is_finite() && s > 0.0, "{name}: grad |sum| {s}");
+        }
     }
 
     #[test]

@@ -20,5 +20,6 @@ pub use config::VaeConfig;
 pub use layers::ConvCache;
 pub use model::{
     frame_chunks, from_frame_major, gaussian_noise, to_frame_major, AutoencoderKLCogVideoX,
-    Decoder3d, DiagonalGaussian, Encoder3d, Tiling, LATENT_FRAMES_BATCH, SAMPLE_FRAMES_BATCH,
+    Decoder3d, DiagonalGaussian, Encoder3d, Tiling, VaeParts, LATENT_FRAMES_BATCH,
+    SAMPLE_FRAMES_BATCH,
 };

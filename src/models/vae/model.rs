@@ -432,12 +432,31 @@ pub fn gaussian_noise(shape: &[usize], seed: u64) -> candle_core::Result<Tensor>
     Tensor::from_vec(v, shape, &Device::Cpu)
 }
 
+/// Which halves of the VAE to build: a policy only encodes observations, so predict/serve/train
+/// leave the decoder (the larger half) unloaded and `imagine` loads it after the DiT is dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VaeParts {
+    Both,
+    Encoder,
+    Decoder,
+}
+
+impl VaeParts {
+    fn encoder(self) -> bool {
+        matches!(self, Self::Both | Self::Encoder)
+    }
+
+    fn decoder(self) -> bool {
+        matches!(self, Self::Both | Self::Decoder)
+    }
+}
+
 /// `AutoencoderKLCogVideoX`: the CogVideoX 3D causal VAE. Latent scaling (`scaling_factor`) is
 /// left to callers.
 pub struct AutoencoderKLCogVideoX {
     pub cfg: VaeConfig,
-    pub encoder: Encoder3d,
-    pub decoder: Decoder3d,
+    encoder: Option<Encoder3d>,
+    decoder: Option<Decoder3d>,
     quant_conv: Option<PointConv>,
     post_quant_conv: Option<PointConv>,
     tiling: Option<Tiling>,
@@ -449,6 +468,11 @@ impl AutoencoderKLCogVideoX {
     /// Builds the model from a VarBuilder rooted at the `vae/` state dict (`encoder.*`,
     /// `decoder.*`, optional `quant_conv.*` / `post_quant_conv.*`).
     pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> Result<Self> {
+        Self::new_parts(cfg, vb, VaeParts::Both)
+    }
+
+    /// [`Self::new`] building only `parts` (the other half's weights are never read).
+    pub fn new_parts(cfg: &VaeConfig, vb: VarBuilder, parts: VaeParts) -> Result<Self> {
         cfg.validate()?;
         let (device, dtype) = (vb.device().clone(), vb.dtype());
         if device.is_cpu() && dtype == DType::BF16 {
@@ -457,16 +481,24 @@ impl AutoencoderKLCogVideoX {
                  (use --dtype f32 or f16 on the CPU, or a CUDA device for bf16)",
             ));
         }
-        let encoder = Encoder3d::new(cfg, vb.pp("encoder"))?;
-        let decoder = Decoder3d::new(cfg, vb.pp("decoder"))?;
+        let encoder = if parts.encoder() {
+            Some(Encoder3d::new(cfg, vb.pp("encoder"))?)
+        } else {
+            None
+        };
+        let decoder = if parts.decoder() {
+            Some(Decoder3d::new(cfg, vb.pp("decoder"))?)
+        } else {
+            None
+        };
         // Upstream sizes both by out_channels (validate() demands out == latent when used).
         let q = 2 * cfg.out_channels;
-        let quant_conv = if cfg.use_quant_conv {
+        let quant_conv = if cfg.use_quant_conv && parts.encoder() {
             Some(PointConv::new(q, q, vb.pp("quant_conv"))?)
         } else {
             None
         };
-        let post_quant_conv = if cfg.use_post_quant_conv {
+        let post_quant_conv = if cfg.use_post_quant_conv && parts.decoder() {
             Some(PointConv::new(
                 cfg.out_channels,
                 cfg.out_channels,
@@ -489,10 +521,20 @@ impl AutoencoderKLCogVideoX {
 
     /// Loads `dir/config.json` + the weights of a diffusers `vae/` directory.
     pub fn load(dir: &std::path::Path, dtype: DType, device: &Device) -> Result<Self> {
+        Self::load_parts(dir, dtype, device, VaeParts::Both)
+    }
+
+    /// [`Self::load`] of only the encoder or the decoder half.
+    pub fn load_parts(
+        dir: &std::path::Path,
+        dtype: DType,
+        device: &Device,
+        parts: VaeParts,
+    ) -> Result<Self> {
         let cfg = VaeConfig::from_path(dir)?;
         let files = crate::checkpoint::weight_files(dir)?;
         let vb = crate::checkpoint::var_builder(&files, dtype, device)?;
-        Self::new(&cfg, vb).map_err(|e| match e {
+        Self::new_parts(&cfg, vb, parts).map_err(|e| match e {
             Error::Candle(c) => {
                 Error::checkpoint(dir, format!("not a loadable AutoencoderKLCogVideoX: {c}"))
             }
@@ -507,6 +549,20 @@ impl AutoencoderKLCogVideoX {
         }
         self.tiling = tiling;
         Ok(())
+    }
+
+    /// The encoder half; an error when the VAE was loaded decoder-only.
+    pub fn encoder(&self) -> Result<&Encoder3d> {
+        self.encoder.as_ref().ok_or_else(|| {
+            Error::msg("this VAE was loaded without its encoder (VaeParts::Decoder): cannot encode")
+        })
+    }
+
+    /// The decoder half; an error when the VAE was loaded encoder-only.
+    pub fn decoder(&self) -> Result<&Decoder3d> {
+        self.decoder.as_ref().ok_or_else(|| {
+            Error::msg("this VAE was loaded without its decoder (VaeParts::Encoder): cannot decode")
+        })
     }
 
     pub fn tiling(&self) -> Option<Tiling> {
@@ -581,10 +637,13 @@ impl AutoencoderKLCogVideoX {
     /// remainder) with the conv cache carried across; returns frame-major moments.
     fn encode_frames(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let t = x.dim(1)?;
-        let mut cache = self.encoder.new_cache();
+        let enc = self.encoder.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("this VAE was loaded without its encoder".into())
+        })?;
+        let mut cache = enc.new_cache();
         let mut out = Vec::new();
         for (a, b) in frame_chunks(t, SAMPLE_FRAMES_BATCH) {
-            let mut h = self.encoder.forward(&x.narrow(1, a, b - a)?, &mut cache)?;
+            let mut h = enc.forward(&x.narrow(1, a, b - a)?, &mut cache)?;
             if let Some(q) = &self.quant_conv {
                 h = q.forward(&h)?;
             }
@@ -597,14 +656,17 @@ impl AutoencoderKLCogVideoX {
     /// the remainder) with the conv cache carried across.
     fn decode_frames(&self, z: &Tensor) -> candle_core::Result<Tensor> {
         let t = z.dim(1)?;
-        let mut cache = self.decoder.new_cache();
+        let dec = self.decoder.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("this VAE was loaded without its decoder".into())
+        })?;
+        let mut cache = dec.new_cache();
         let mut out = Vec::new();
         for (a, b) in frame_chunks(t, LATENT_FRAMES_BATCH) {
             let mut zc = z.narrow(1, a, b - a)?;
             if let Some(p) = &self.post_quant_conv {
                 zc = p.forward(&zc)?;
             }
-            out.push(self.decoder.forward(&zc, &mut cache)?);
+            out.push(dec.forward(&zc, &mut cache)?);
         }
         Tensor::cat(&out, 1)
     }
@@ -612,6 +674,7 @@ impl AutoencoderKLCogVideoX {
     /// Encoder moments `[B, 2·latent, T', H/8, W/8]` (PyTorch layout) of a video
     /// `[B, C, T, H, W]` in [-1, 1].
     pub fn encode_moments(&self, x: &Tensor) -> Result<Tensor> {
+        self.encoder()?;
         self.check_video_shape(x.dims())?;
         let xf = self.prepare(x)?;
         let (_, _, _, h, w) = xf.dims5()?;
@@ -632,6 +695,7 @@ impl AutoencoderKLCogVideoX {
     /// `decode(z).sample`: latents `[B, latent, T, h, w]` (unscaled: divide diffusion latents
     /// by `scaling_factor` first) -> video `[B, C_out, T_out, 8h, 8w]`.
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
+        self.decoder()?;
         self.check_latent_shape(z.dims())?;
         let zf = self.prepare(z)?;
         let (_, _, _, h, w) = zf.dims5()?;
