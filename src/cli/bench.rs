@@ -60,8 +60,8 @@ pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
     }
 }
 
-/// A field of /proc/self/status in MiB (Linux; None elsewhere).
-fn proc_status_mib(field: &str) -> Option<f64> {
+/// A field of /proc/self/status in MiB (Linux; None elsewhere). Shared by every bench.
+pub(crate) fn proc_status_mib(field: &str) -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with(field))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
@@ -69,7 +69,7 @@ fn proc_status_mib(field: &str) -> Option<f64> {
 }
 
 /// User + system CPU seconds of this process so far (Linux; clock ticks at the usual 100 Hz).
-fn cpu_seconds() -> f64 {
+pub(crate) fn cpu_seconds() -> f64 {
     const TICKS_PER_S: f64 = 100.0;
     let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
         return f64::NAN;
@@ -90,10 +90,14 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// Median (NaN for no values).
+pub(crate) fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
-    if n % 2 == 1 {
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
         v[n / 2]
     } else {
         0.5 * (v[n / 2 - 1] + v[n / 2])
@@ -134,7 +138,7 @@ fn run_vae(g: &GlobalOpts, a: VaeBenchArgs) -> Result<()> {
             out_shape = y.dims().to_vec();
         }
         let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
-        let med = median(&mut times.clone());
+        let med = median(&times);
         tracing::info!(
             "vae decode {t} latents {0}x{0}: median {med:.2} s, peak RSS {peak:.0} MiB",
             a.size

@@ -6,6 +6,7 @@
 //! is what a deployed policy pays per observation; the stages are the ones `videovla predict`
 //! reports (`pipeline::{observations, image_latents, denoise}`).
 
+use super::bench::{cpu_seconds, median, proc_status_mib};
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::Args;
@@ -81,47 +82,6 @@ impl StepTimes {
             _ => self.total,
         }
     }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
-/// VmHWM of this process in MiB (Linux; NaN elsewhere).
-fn peak_rss_mib() -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/status") else {
-        return f64::NAN;
-    };
-    s.lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// User + system CPU seconds of this process so far (Linux, 100 Hz clock ticks; NaN elsewhere).
-fn cpu_seconds() -> f64 {
-    const TICKS_PER_S: f64 = 100.0;
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
-        return f64::NAN;
-    };
-    // utime and stime are fields 14 and 15, i.e. 12 and 13 after the `(comm)` field.
-    let rest = s.rsplit_once(')').map_or("", |(_, r)| r);
-    let f: Vec<f64> = rest
-        .split_whitespace()
-        .skip(11)
-        .take(2)
-        .map(|v| v.parse().unwrap_or(f64::NAN))
-        .collect();
-    f.iter().sum::<f64>() / TICKS_PER_S
 }
 
 fn secs(t: Instant) -> f64 {
@@ -269,8 +229,8 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
         }
     }
 
-    let med = |stage: &str| median(runs.iter().map(|r| r.get(stage)).collect());
-    let peak = peak_rss_mib();
+    let med = |stage: &str| median(&runs.iter().map(|r| r.get(stage)).collect::<Vec<_>>());
+    let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
     if a.json {
         let stages: serde_json::Map<String, serde_json::Value> = STAGES
             .iter()

@@ -5,6 +5,7 @@
 //! (`SATVideoDiffusionEngine_withact.forward` + `loss.backward()` + `torch.optim.AdamW`), and
 //! `scripts/bench_torch.py compare-train` alternates the two.
 
+use super::bench::{cpu_seconds, median, proc_status_mib};
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use candle_core::{DType, Tensor, Var};
@@ -50,47 +51,6 @@ pub struct TrainBenchArgs {
     /// Print one JSON line instead of the human summary.
     #[arg(long)]
     pub json: bool,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
-/// A field of /proc/self/status in MiB (Linux; NaN elsewhere).
-fn status_mib(field: &str) -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/status") else {
-        return f64::NAN;
-    };
-    s.lines()
-        .find(|l| l.starts_with(field))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// User + system CPU seconds of this process so far (Linux, 100 Hz clock ticks; NaN elsewhere).
-fn cpu_seconds() -> f64 {
-    const TICKS_PER_S: f64 = 100.0;
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
-        return f64::NAN;
-    };
-    // utime and stime are fields 14 and 15, i.e. 12 and 13 after the `(comm)` field.
-    let rest = s.rsplit_once(')').map_or("", |(_, r)| r);
-    let f: Vec<f64> = rest
-        .split_whitespace()
-        .skip(11)
-        .take(2)
-        .map(|v| v.parse().unwrap_or(f64::NAN))
-        .collect();
-    f.iter().sum::<f64>() / TICKS_PER_S
 }
 
 pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
@@ -215,7 +175,7 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
     };
 
     let _ = std::fs::write("/proc/self/clear_refs", "5"); // reset VmHWM for this case
-    let rss_before = status_mib("VmRSS:");
+    let rss_before = proc_status_mib("VmRSS:").unwrap_or(f64::NAN);
     for _ in 0..a.warmup {
         step(&mut src)?;
     }
@@ -232,8 +192,8 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
         times.push(t0.elapsed().as_secs_f64());
         cpu.push(cpu_seconds() - c0);
     }
-    let peak = status_mib("VmHWM:");
-    let med = median(times.clone());
+    let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
+    let med = median(&times);
     let tokens = m.max_text_seq_length + m.num_video_tokens() + m.num_action_tokens;
     if a.json {
         let line = serde_json::json!({

@@ -292,6 +292,7 @@ impl Bundle {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::hub::tests::fake_repo;
 
     /// Offline options on a tempdir cache: no test touches the network or the environment.
     fn offline(cache: &Path) -> HubOptions {
@@ -300,19 +301,6 @@ mod tests {
             offline: true,
             progress: false,
         }
-    }
-
-    fn fake_repo(cache: &Path, repo: &str, rev: &str, files: &[(&str, &str)]) -> PathBuf {
-        let root = cache.join(format!("models--{}", repo.replace('/', "--")));
-        let snap = root.join("snapshots").join(rev);
-        for (f, body) in files {
-            let p = snap.join(f);
-            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-            std::fs::write(p, body).unwrap();
-        }
-        std::fs::create_dir_all(root.join("refs")).unwrap();
-        std::fs::write(root.join("refs/main"), rev).unwrap();
-        snap
     }
 
     #[test]

@@ -511,11 +511,17 @@ fn download(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A fake hub cache: `models--org--name/snapshots/<rev>/...` + `refs/main`.
-    fn fake_repo(cache: &Path, repo: &str, rev: &str, files: &[(&str, &str)]) -> PathBuf {
+    /// A fake hub cache: `models--org--name/snapshots/<rev>/...` + `refs/main` (also used by
+    /// bundle.rs's tests).
+    pub(crate) fn fake_repo(
+        cache: &Path,
+        repo: &str,
+        rev: &str,
+        files: &[(&str, &str)],
+    ) -> PathBuf {
         let root = cache.join(format!("models--{}", repo.replace('/', "--")));
         let snap = root.join("snapshots").join(rev);
         for (f, body) in files {
