@@ -21,6 +21,7 @@ pub struct Rgb8 {
 pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8> {
     let fmt = match sniff_image(bytes) {
         ImageFormat::Jpeg => return decode_jpeg(bytes),
+        ImageFormat::Ppm => return decode_ppm(bytes),
         ImageFormat::Png => image::ImageFormat::Png,
         ImageFormat::Unknown => {
             return Err(Error::msg(format!(
@@ -37,6 +38,40 @@ pub fn decode_rgb(bytes: &[u8]) -> Result<Rgb8> {
         width: img.width() as usize,
         height: img.height() as usize,
         data: img.into_raw(),
+    })
+}
+
+/// `P6\n{w} {h}\n255\n` + RGB8 rows, as [`encode_ppm`] writes it.
+pub fn encode_ppm(width: usize, height: usize, rgb: &[u8]) -> Vec<u8> {
+    let mut out = format!("P6\n{width} {height}\n255\n").into_bytes();
+    out.extend_from_slice(rgb);
+    out
+}
+
+/// Reads what [`encode_ppm`] writes (a header and a copy: decoded video frames are handed on
+/// this way so windows do not pay an image-codec round trip per frame).
+fn decode_ppm(bytes: &[u8]) -> Result<Rgb8> {
+    let bad = || Error::msg(format!("malformed PPM image of {} bytes", bytes.len()));
+    let mut fields = Vec::with_capacity(4);
+    let mut at = 0;
+    while fields.len() < 4 {
+        let end = at
+            + bytes[at..]
+                .iter()
+                .position(|c| c.is_ascii_whitespace())
+                .ok_or_else(bad)?;
+        fields.push(std::str::from_utf8(&bytes[at..end]).map_err(|_| bad())?);
+        at = end + 1;
+    }
+    let num = |s: &str| s.parse::<usize>().map_err(|_| bad());
+    let (w, h) = (num(fields[1])?, num(fields[2])?);
+    if fields[0] != "P6" || fields[3] != "255" || bytes.len() - at != w * h * 3 {
+        return Err(bad());
+    }
+    Ok(Rgb8 {
+        width: w,
+        height: h,
+        data: bytes[at..].to_vec(),
     })
 }
 

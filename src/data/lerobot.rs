@@ -9,9 +9,10 @@
 //! decoded by [`crate::video::decode`] (H.264; AV1 is refused with the re-encoding command): row r
 //! of an episode shows video frame `round((from_timestamp + timestamp[r]) · fps)`, as LeRobot's
 //! `_query_videos` shifts `timestamp` by the episode's `videos/{key}/from_timestamp`. Decoded
-//! frames are handed on as lossless PNG bytes in [`Values::Images`], so windows treat image and
+//! frames are handed on as raw PPM (`P6`) bytes in [`Values::Images`], so windows treat image and
 //! video features alike.
 
+use super::image::encode_ppm;
 use super::rlds::{Episode, Values};
 use crate::{Error, Result};
 use arrow_array::cast::AsArray;
@@ -251,25 +252,6 @@ const DEFAULT_VIDEO_PATH: &str =
 /// v2.x default `video_path`.
 const LEGACY_VIDEO_PATH: &str =
     "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4";
-
-/// Lossless, quickly written PNG of a decoded frame (decoded again by the window builder).
-fn png_fast(img: &image::RgbImage) -> Result<Vec<u8>> {
-    use image::ImageEncoder;
-    let mut buf = Vec::new();
-    image::codecs::png::PngEncoder::new_with_quality(
-        &mut buf,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::NoFilter,
-    )
-    .write_image(
-        img.as_raw(),
-        img.width(),
-        img.height(),
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|e| Error::msg(format!("PNG encoding failed: {e}")))?;
-    Ok(buf)
-}
 
 /// Row `i` of a utf8 or large_utf8 column.
 fn string_at(a: &ArrayRef, i: usize) -> String {
@@ -579,7 +561,7 @@ impl LeRobotDataset {
     }
 
     /// Decodes the frames of video feature `name` for the rows of one episode (`timestamp`
-    /// column + the episode's `from_timestamp`), as PNG bytes.
+    /// column + the episode's `from_timestamp`), as raw PPM bytes.
     fn video_frames(
         &self,
         name: &str,
@@ -637,11 +619,15 @@ impl LeRobotDataset {
                 v.from_timestamp
             ))
         })?;
-        let png = idx
+        // Raw PPM: the window builder reads it back with a copy, not a codec round trip.
+        let ppm = idx
             .iter()
-            .map(|&k| png_fast(&frames[k - lo]))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Values::Images(png))
+            .map(|&k| {
+                let f = &frames[k - lo];
+                encode_ppm(f.width() as usize, f.height() as usize, f.as_raw())
+            })
+            .collect();
+        Ok(Values::Images(ppm))
     }
 
     /// Features stored as mp4 video.

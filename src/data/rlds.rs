@@ -19,17 +19,22 @@ use std::path::{Path, PathBuf};
 pub enum ImageFormat {
     Jpeg,
     Png,
+    /// Binary PPM (`P6`): how decoded video frames are handed on (no codec round trip).
+    Ppm,
     Unknown,
 }
 
 const JPEG_MAGIC: [u8; 2] = [0xff, 0xd8];
 const PNG_MAGIC: [u8; 4] = [0x89, b'P', b'N', b'G'];
+const PPM_MAGIC: [u8; 3] = [b'P', b'6', b'\n'];
 
 pub fn sniff_image(b: &[u8]) -> ImageFormat {
     if b.starts_with(&JPEG_MAGIC) {
         ImageFormat::Jpeg
     } else if b.starts_with(&PNG_MAGIC) {
         ImageFormat::Png
+    } else if b.starts_with(&PPM_MAGIC) {
+        ImageFormat::Ppm
     } else {
         ImageFormat::Unknown
     }

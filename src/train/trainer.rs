@@ -919,6 +919,7 @@ impl Run<'_> {
         let mut se_first = 0f64;
         let mut se_mean = 0f64;
         let mut n = 0usize;
+        let sampler = build_sampler(&cfg.diffusion, &SamplerOverrides::default())?;
         for (ci, chunk) in windows.chunks(self.r.batch_size.max(1)).enumerate() {
             let b = make_batch(data, chunk.to_vec(), self.dev)?;
             let bs = chunk.len();
@@ -939,7 +940,6 @@ impl Run<'_> {
             };
             let ids = Tensor::full(self.r.data.robot_id, bs, self.dev)?;
             let mut den = DitDenoiser::new(dit, &b.text, &img, &ids, None, None)?;
-            let sampler = build_sampler(&cfg.diffusion, &SamplerOverrides::default())?;
             let shape = SampleShape {
                 video: vec![bs, frames, c, lh, lw],
                 actions: vec![bs, cfg.model.num_action_tokens, cfg.model.action_dim],

@@ -14,6 +14,7 @@
 //! AV1 (`av01`, LeRobot's default `libsvtav1`) is not decoded by this build: it is reported with
 //! the re-encoding command instead (see [`VideoCodec`]).
 
+use super::mp4::{avcc_to_annex_b, parameter_sets_annex_b};
 use crate::{Error, Result};
 use image::RgbImage;
 use std::path::Path;
@@ -74,8 +75,6 @@ pub struct VideoTrack {
     pub width: u32,
     pub height: u32,
 }
-
-const START_CODE: [u8; 4] = [0, 0, 0, 1];
 
 impl VideoTrack {
     pub fn open(path: &Path) -> Result<Self> {
@@ -145,19 +144,7 @@ impl VideoTrack {
             Some(s) => s.entries.clone(),
             None => (1..=n).collect(),
         };
-        let sps = t
-            .sequence_parameter_set()
-            .map_err(|e| mp4_err(path, e))?
-            .to_vec();
-        let pps = t
-            .picture_parameter_set()
-            .map_err(|e| mp4_err(path, e))?
-            .to_vec();
-        let mut head = Vec::new();
-        for p in [&sps, &pps] {
-            head.extend_from_slice(&START_CODE);
-            head.extend_from_slice(p);
-        }
+        let head = parameter_sets_annex_b(t, path)?;
         let (width, height) = (u32::from(t.width()), u32::from(t.height()));
         Ok(Self {
             path: path.to_path_buf(),
@@ -231,19 +218,7 @@ impl VideoTrack {
             } else {
                 Vec::new()
             };
-            let mut b: &[u8] = &sample.bytes;
-            while b.len() >= 4 {
-                let len = u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize;
-                if len > b.len() - 4 {
-                    return Err(Error::msg(format!(
-                        "{}: sample {s} has a NAL unit past its end",
-                        self.path.display()
-                    )));
-                }
-                packet.extend_from_slice(&START_CODE);
-                packet.extend_from_slice(&b[4..4 + len]);
-                b = &b[4 + len..];
-            }
+            avcc_to_annex_b(&sample.bytes, &mut packet, &self.path, s)?;
             if let Some(yuv) = dec.decode(&packet).map_err(|e| h264_err(&self.path, e))? {
                 push(&mut out, &yuv);
             }

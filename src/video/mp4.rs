@@ -223,28 +223,51 @@ pub fn mp4_info(path: &Path) -> Result<Mp4Info> {
     })
 }
 
+const START_CODE: [u8; 4] = [0, 0, 0, 1];
+
+/// The track's SPS and PPS as Annex-B NAL units (what a decoder must see before the first
+/// sample it decodes).
+pub(crate) fn parameter_sets_annex_b(t: &::mp4::Mp4Track, path: &Path) -> Result<Vec<u8>> {
+    let sps = t.sequence_parameter_set().map_err(|e| mp4_err(path, e))?;
+    let pps = t.picture_parameter_set().map_err(|e| mp4_err(path, e))?;
+    let mut head = Vec::with_capacity(sps.len() + pps.len() + 2 * START_CODE.len());
+    for p in [sps, pps] {
+        head.extend_from_slice(&START_CODE);
+        head.extend_from_slice(p);
+    }
+    Ok(head)
+}
+
+/// Appends the length-prefixed (AVCC) NAL units of MP4 sample `id` to `packet` in Annex-B form.
+pub(crate) fn avcc_to_annex_b(
+    mut b: &[u8],
+    packet: &mut Vec<u8>,
+    path: &Path,
+    id: u32,
+) -> Result<()> {
+    while b.len() >= 4 {
+        let len = u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize;
+        if len > b.len() - 4 {
+            return Err(Error::msg(format!(
+                "{}: sample {id} has a NAL unit past its end",
+                path.display()
+            )));
+        }
+        packet.extend_from_slice(&START_CODE);
+        packet.extend_from_slice(&b[4..4 + len]);
+        b = &b[4 + len..];
+    }
+    Ok(())
+}
+
 /// Decodes every frame of the H.264 track of an MP4 file to RGB.
 pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
     let (mut reader, id) = open_video_track(path)?;
-    let (sps, pps, n) = {
+    let (head, n) = {
         let t = &reader.tracks()[&id];
-        let sps = t
-            .sequence_parameter_set()
-            .map_err(|e| mp4_err(path, e))?
-            .to_vec();
-        let pps = t
-            .picture_parameter_set()
-            .map_err(|e| mp4_err(path, e))?
-            .to_vec();
-        (sps, pps, t.sample_count())
+        (parameter_sets_annex_b(t, path)?, t.sample_count())
     };
     let mut dec = openh264::decoder::Decoder::new().map_err(h264_err)?;
-    let start = [0u8, 0, 0, 1];
-    let mut head = Vec::new();
-    for p in [&sps, &pps] {
-        head.extend_from_slice(&start);
-        head.extend_from_slice(p);
-    }
     let mut frames = Vec::with_capacity(n as usize);
     let mut push = |yuv: &openh264::decoder::DecodedYUV<'_>| {
         use openh264::formats::YUVSource;
@@ -259,19 +282,7 @@ pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
             .map_err(|e| mp4_err(path, e))?
             .ok_or_else(|| Error::msg(format!("{}: sample {i} missing", path.display())))?;
         let mut packet = if i == 1 { head.clone() } else { Vec::new() };
-        let mut b: &[u8] = &s.bytes;
-        while b.len() >= 4 {
-            let len = u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize;
-            if len > b.len() - 4 {
-                return Err(Error::msg(format!(
-                    "{}: sample {i} has a NAL past its end",
-                    path.display()
-                )));
-            }
-            packet.extend_from_slice(&start);
-            packet.extend_from_slice(&b[4..4 + len]);
-            b = &b[4 + len..];
-        }
+        avcc_to_annex_b(&s.bytes, &mut packet, path, i)?;
         if let Some(yuv) = dec.decode(&packet).map_err(h264_err)? {
             push(&yuv);
         }
