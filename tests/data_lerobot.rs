@@ -174,14 +174,13 @@ fn reads_the_v2_layout() {
     }
 }
 
-/// The H.264 video feature of `tests/fixtures/lerobot_video` (LeRobot's own writer, libx264 High
-/// profile, g=2, two episodes in one mp4): frames decoded in Rust (openh264, frame
-/// round((from_timestamp + timestamp)·fps)) against what the reader returned (PyAV/FFmpeg decode).
-#[test]
-fn decodes_h264_video_features_like_lerobot() {
-    let m = common::manifest("lerobot_video");
-    let refs = common::load_tensors(&common::fixture("lerobot_video/reference.safetensors"));
-    let root = common::fixture("lerobot_video").join(m["root"].as_str().unwrap());
+/// Frames of the video feature of fixture `group` decoded in Rust (frame
+/// round((from_timestamp + timestamp)·fps)) against what LeRobot's reader returned (PyAV/FFmpeg):
+/// (max |diff|, mean |diff|) over all frames.
+fn video_feature_vs_lerobot(group: &str) -> (u8, f64) {
+    let m = common::manifest(group);
+    let refs = common::load_tensors(&common::fixture(&format!("{group}/reference.safetensors")));
+    let root = common::fixture(group).join(m["root"].as_str().unwrap());
     let ds = LeRobotDataset::open(&root).unwrap();
     assert_eq!(ds.video_keys(), vec!["observation.images.image"]);
     let want = refs["lerobot_frames"].clone();
@@ -209,16 +208,39 @@ fn decodes_h264_video_features_like_lerobot() {
     }
     assert_eq!(row, n, "one frame per dataset row");
     let mean = sum as f64 / count as f64;
-    println!(
-        "openh264 vs PyAV/FFmpeg rgb24: max |diff| {max}, mean |diff| {mean:.3} over {n} frames"
-    );
+    println!("{group}: Rust vs PyAV/FFmpeg rgb24: max |diff| {max}, mean |diff| {mean:.3} over {n} frames");
+    windows_through_the_registry(&root);
+    (max, mean)
+}
+
+/// The H.264 video feature of `tests/fixtures/lerobot_video` (LeRobot's own writer, libx264 High
+/// profile, g=2, two episodes in one mp4), decoded by openh264.
+#[test]
+fn decodes_h264_video_features_like_lerobot() {
+    let (max, mean) = video_feature_vs_lerobot("lerobot_video");
     // Same decoded YUV (H.264 decoding is bit-exact); the YUV->RGB conversion rounds differently
     // from FFmpeg's SIMD path (measured: max 2, mean ~0.6).
     assert!(max <= 2 && mean < 0.8, "max {max} mean {mean}");
+}
+
+/// The AV1 video feature of `tests/fixtures/lerobot_av1` (LeRobot's default `libsvtav1`, g=2),
+/// decoded by rav1d; the reference decoded it with FFmpeg's libdav1d.
+#[cfg(feature = "av1")]
+#[test]
+fn decodes_av1_video_features_like_lerobot() {
+    let m = common::manifest("lerobot_av1");
+    assert_eq!(m["video_info"]["video.codec"], "av1");
+    let (max, mean) = video_feature_vs_lerobot("lerobot_av1");
+    // AV1 decoding is normative (rav1d is a port of the libdav1d the reference used), so only
+    // the YUV->RGB rounding differs, as for H.264.
+    assert!(max <= 2 && mean < 0.8, "max {max} mean {mean}");
+}
+
+fn windows_through_the_registry(root: &std::path::Path) {
 
     // Through the registry into training windows.
     let od = OpenedDataset::open(
-        &root,
+        root,
         "lerobot",
         &Registry::builtin(),
         ReadOptions::default(),

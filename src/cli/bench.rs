@@ -24,6 +24,8 @@ pub enum BenchCmd {
     Predict(super::bench_predict::PredictBenchArgs),
     /// One DiT training step (noising, forward, loss, backward, AdamW): samples/s and peak RSS.
     Train(super::bench_train::TrainBenchArgs),
+    /// Decoded frames/s of a whole MP4 video track (H.264 or AV1), as LeRobot video features cost.
+    Video(super::bench_video::VideoBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -57,6 +59,7 @@ pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
         BenchCmd::Data(x) => super::bench_data::run_data(g, x),
         BenchCmd::Predict(x) => super::bench_predict::run_predict(g, x),
         BenchCmd::Train(x) => super::bench_train::run_train(g, x),
+        BenchCmd::Video(x) => super::bench_video::run_video(g, x),
     }
 }
 

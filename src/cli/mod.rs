@@ -8,6 +8,7 @@ mod bench;
 mod bench_data;
 mod bench_predict;
 mod bench_train;
+mod bench_video;
 mod component;
 mod component_t5;
 mod component_transformer;

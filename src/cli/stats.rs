@@ -1,14 +1,19 @@
-//! `videovla stats --data DIR --dataset NAME --output norm_stats.json`: action statistics of a
-//! dataset after its OXE standardisation (OpenVLA `dataset_statistics.json` layout).
+//! `videovla stats --data DIR --dataset NAME --output norm_stats.json`: action (and, with a
+//! registry `proprio` spec, proprio) statistics of a dataset after its OXE standardisation
+//! (OpenVLA `dataset_statistics.json` layout). Episodes are read without their camera features:
+//! no video is decoded and no image column is read.
 
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
+use videovla::data::proprio::ProprioRows;
 use videovla::data::registry::Registry;
 use videovla::data::rlds::ReadOptions;
-use videovla::data::source::OpenedDataset;
-use videovla::data::stats::{compute_stats, read_norm_stats, write_norm_stats, NormStats};
+use videovla::data::source::{Frames, OpenedDataset};
+use videovla::data::stats::{
+    compute_proprio_stats, compute_stats, read_norm_stats, write_norm_stats, NormStats,
+};
 use videovla::data::tfrecord::OnCorrupt;
 use videovla::data::transforms::ActionOrder;
 
@@ -75,8 +80,20 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
         indicatif::ProgressBar::new(n as u64)
     };
     let mut episodes = Vec::with_capacity(n);
+    let mut proprio: Vec<ProprioRows> = Vec::new();
     for i in 0..n {
-        let (_, std) = ds.episode(i)?;
+        let (raw, std) = ds.episode_with(i, Frames::None)?;
+        if let Some(rows) = ds.proprio(i, &raw, &std)? {
+            if let Some(first) = proprio.first().map(|r| r.dim) {
+                anyhow::ensure!(
+                    rows.dim == first,
+                    "dataset `{}` episode {i}: proprio has {} dims per step, episode 0 has {first}",
+                    ds.name,
+                    rows.dim
+                );
+            }
+            proprio.push(rows);
+        }
         episodes.push(
             std.actions
                 .into_iter()
@@ -89,17 +106,24 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let st = compute_stats(&episodes, order)?;
+    let mut st = compute_stats(&episodes, order)?;
+    if ds.config.proprio.is_some() {
+        st.proprio =
+            Some(compute_proprio_stats(&proprio).with_context(|| format!("{}: proprio", ds.name))?);
+    }
     let mut all: NormStats = if a.output.is_file() {
         read_norm_stats(&a.output)?
     } else {
         NormStats::new()
     };
     tracing::info!(
-        "{}: {} trajectories, {} transitions -> {}",
+        "{}: {} trajectories, {} transitions, proprio {} -> {}",
         ds.name,
         st.num_trajectories,
         st.num_transitions,
+        st.proprio
+            .as_ref()
+            .map_or("none".to_string(), |p| format!("{} dims", p.mean.len())),
         a.output.display()
     );
     all.insert(ds.name.clone(), st);

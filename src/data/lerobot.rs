@@ -6,7 +6,7 @@
 //! [`Values::F32`]/[`Values::I64`], image features (HF `Image` = struct{bytes,path}) become
 //! [`Values::Images`], and the task string of each frame is exposed as step key `task`.
 //! Video features (mp4, one file per episode in v2.x, many episodes concatenated in v3.0) are
-//! decoded by [`crate::video::decode`] (H.264; AV1 is refused with the re-encoding command): row r
+//! decoded by [`crate::video::decode`] (H.264, and AV1 with the `av1` feature): row r
 //! of an episode shows video frame `round((from_timestamp + timestamp[r]) · fps)`, as LeRobot's
 //! `_query_videos` shifts `timestamp` by the episode's `videos/{key}/from_timestamp`. Decoded
 //! frames are handed on as raw PPM (`P6`) bytes in [`Values::Images`], so windows treat image and
@@ -19,6 +19,7 @@ use arrow_array::cast::AsArray;
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -74,13 +75,51 @@ pub struct LeRobotDataset {
 }
 
 fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
+    read_batches_except(path, &|_| false)
+}
+
+/// The batches of a parquet file without the top-level columns `skip` names: the parquet
+/// reader's projection leaves them undecoded and unread (PNG bytes of image features).
+fn read_batches_except(path: &Path, skip: &dyn Fn(&str) -> bool) -> Result<Vec<RecordBatch>> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let perr = |e: &dyn std::fmt::Display| Error::msg(format!("{}: parquet: {e}", path.display()));
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| perr(&e))?
+    let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| perr(&e))?;
+    // Arrow top-level field i is parquet root column i.
+    let keep: Vec<usize> = builder
+        .schema()
+        .fields()
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| !skip(f.name()))
+        .map(|(i, _)| i)
+        .collect();
+    let mask = ProjectionMask::roots(builder.parquet_schema(), keep);
+    let reader = builder
+        .with_projection(mask)
         .build()
         .map_err(|e| perr(&e))?;
     reader.map(|b| b.map_err(|e| perr(&e))).collect()
+}
+
+/// Which image and video features an episode read returns (numeric and text columns always).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameSelect<'a> {
+    /// Every image and video feature (videos decoded).
+    All,
+    /// None: no video is decoded and no image column is read (statistics, instruction scans).
+    None,
+    /// Only this feature (the registry's `image_key`: what training windows show).
+    Only(&'a str),
+}
+
+impl FrameSelect<'_> {
+    pub fn wants(&self, feature: &str) -> bool {
+        match self {
+            FrameSelect::All => true,
+            FrameSelect::None => false,
+            FrameSelect::Only(k) => *k == feature,
+        }
+    }
 }
 
 fn column<'a>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRef> {
@@ -441,9 +480,15 @@ impl LeRobotDataset {
         self.episodes.len()
     }
 
-    /// Episode `i` (the i-th episode index in ascending order). `task_key` names the step key
-    /// the per-frame task strings are exposed under.
+    /// Episode `i` (the i-th episode index in ascending order) with every image and video
+    /// feature. `task_key` names the step key the per-frame task strings are exposed under.
     pub fn episode(&self, i: usize, task_key: &str) -> Result<Episode> {
+        self.episode_with(i, task_key, FrameSelect::All)
+    }
+
+    /// [`episode`](Self::episode) with only the image/video features `frames` selects: the
+    /// others are neither read from parquet nor decoded, and are absent from the episode.
+    pub fn episode_with(&self, i: usize, task_key: &str, frames: FrameSelect) -> Result<Episode> {
         let (&ep_idx, loc) = self.episodes.iter().nth(i).ok_or_else(|| {
             Error::msg(format!(
                 "{}: episode {i} out of range ({})",
@@ -451,7 +496,13 @@ impl LeRobotDataset {
                 self.episodes.len()
             ))
         })?;
-        let batches = read_batches(&loc.file)?;
+        let skip = |c: &str| {
+            self.info
+                .features
+                .get(c)
+                .is_some_and(|f| matches!(f.dtype.as_str(), "image" | "video") && !frames.wants(c))
+        };
+        let batches = read_batches_except(&loc.file, &skip)?;
         let mut steps: BTreeMap<String, Values> = BTreeMap::new();
         let mut n = 0;
         let mut parts: BTreeMap<String, Vec<Values>> = BTreeMap::new();
@@ -465,6 +516,9 @@ impl LeRobotDataset {
             }
             n += rows.len();
             for (name, f) in &self.info.features {
+                if skip(name) {
+                    continue;
+                }
                 let what = format!("{} `{name}`", loc.file.display());
                 let v = match f.dtype.as_str() {
                     "video" => {
@@ -540,7 +594,7 @@ impl LeRobotDataset {
             steps.insert(task_key.to_string(), Values::Text(t));
         }
         for (name, f) in &self.info.features {
-            if f.dtype == "video" && !steps.contains_key(name) {
+            if f.dtype == "video" && frames.wants(name) && !steps.contains_key(name) {
                 let v = self.video_frames(name, f, loc, &steps)?;
                 steps.insert(name.clone(), v);
             }
@@ -575,20 +629,6 @@ impl LeRobotDataset {
                 self.root.display()
             ))
         })?;
-        let codec = f
-            .info
-            .as_ref()
-            .and_then(|i| i.get("video.codec"))
-            .and_then(|c| c.as_str())
-            .unwrap_or("");
-        if codec == "av1" || codec == "libsvtav1" {
-            return Err(Error::msg(format!(
-                "AV1 video feature `{name}` ({}): this build decodes H.264 only (no AV1 decoder is \
-                 linked); {}",
-                v.file.display(),
-                crate::video::decode::REENCODE_HINT
-            )));
-        }
         let Some(Values::F32 { data: ts, .. }) = steps.get("timestamp") else {
             return Err(Error::msg(format!(
                 "{}: video feature `{name}` needs the `timestamp` column",

@@ -14,6 +14,7 @@ pub mod latent_cache;
 pub mod lerobot;
 pub mod loader;
 pub mod preprocess;
+pub mod proprio;
 pub mod registry;
 pub mod rlds;
 pub mod source;

@@ -36,7 +36,7 @@ use super::latent_cache::{
 };
 use super::registry::Registry;
 use super::rlds::ReadOptions;
-use super::source::OpenedDataset;
+use super::source::{Frames, OpenedDataset};
 use super::stats::{read_norm_stats, NormStats};
 use super::transforms::{instruction, ACTION_DIM};
 use super::window::{action_chunk, make_windows, WindowSpec, VAE_TIME_STRIDE};
@@ -259,7 +259,8 @@ impl Prepared {
         let mut ids: BTreeMap<String, usize> = BTreeMap::new();
         for (d, ds) in self.datasets.iter().enumerate() {
             for ep in 0..self.episodes(d) {
-                let (raw, std) = ds.episode(ep)?;
+                // The plan needs actions and instructions only: no camera is read.
+                let (raw, std) = ds.episode_with(ep, Frames::None)?;
                 for t in (0..std.actions.len()).step_by(self.config.start_stride) {
                     let text = instruction(&raw, &ds.config.instruction_key, std.source_steps[t])?;
                     let id = *ids.entry(text.clone()).or_insert_with(|| {

@@ -5,9 +5,18 @@
 //! ```json
 //! { "my_robot": { "format": "lerobot", "image_key": "observation.images.front",
 //!                 "instruction_key": "task", "fps": 10,
-//!                 "transform": {"action_keys": ["action"], "gripper": "invert"} } }
+//!                 "transform": {"action_keys": ["action"], "gripper": "invert"},
+//!                 "proprio": ["observation.state"] } }
 //! ```
+//!
+//! `proprio` (optional; absent = no proprio statistics) lists the state keys concatenated into
+//! the proprio vector, as OpenVLA's `state_obs_keys`: a step key, a sliced key (`"key[0:6]"`,
+//! `[a:]`, `[:b]`, negative bounds as Python) or `null` for one zero-padded dim
+//! ([`super::proprio`]). The built-ins: fractal `base_pose_tool_reached ++ gripper_closed`
+//! (POS_QUAT, 8-D), bridge `state[0:6], null, state[6:7]` (EEF_state, pad, gripper_state: 8-D),
+//! `lerobot` `observation.state`.
 
+use super::proprio::ProprioSpec;
 use super::transforms::TransformSpec;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -49,6 +58,10 @@ pub struct DatasetConfig {
     /// Split to read (RLDS).
     #[serde(default = "default_split")]
     pub split: String,
+    /// State keys concatenated into the proprio vector (OpenVLA `state_obs_keys`; `null` = one
+    /// zero dim); `None`: no proprio statistics.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio: Option<ProprioSpec>,
 }
 
 fn default_split() -> String {
@@ -87,6 +100,12 @@ fn parse(text: &str, origin: &str) -> Result<BTreeMap<String, DatasetConfig>> {
             origin: origin.to_string(),
             message: format!("dataset `{name}`: {e}"),
         })?;
+        if let Some(p) = &c.proprio {
+            p.entries().map_err(|e| Error::Config {
+                origin: origin.to_string(),
+                message: format!("dataset `{name}`: {e}"),
+            })?;
+        }
     }
     Ok(map)
 }
@@ -161,6 +180,58 @@ mod tests {
         let r = Registry::with_file(&p).unwrap();
         assert_eq!(r.get("mine").unwrap().1.image_key, "obs/rgb");
         std::fs::write(&p, r#"{"bad": {"format": "rlds", "image_key": "x", "instruction_key": "y", "fps": 1, "transform": "nope"}}"#).unwrap();
+        assert!(Registry::with_file(&p).is_err());
+    }
+
+    #[test]
+    fn proprio_specs() {
+        let r = Registry::builtin();
+        let spec = |n: &str| r.get(n).unwrap().1.proprio.clone();
+        assert_eq!(
+            spec("fractal").unwrap().0,
+            vec![
+                Some("observation/base_pose_tool_reached".to_string()),
+                Some("observation/gripper_closed".to_string())
+            ]
+        );
+        for n in ["bridge_orig", "bridge"] {
+            assert_eq!(
+                spec(n).unwrap().0,
+                vec![
+                    Some("observation/state[0:6]".to_string()),
+                    None,
+                    Some("observation/state[6:7]".to_string())
+                ],
+                "{n}"
+            );
+        }
+        assert_eq!(
+            spec("lerobot").unwrap().0,
+            vec![Some("observation.state".to_string())]
+        );
+        assert!(spec("metaworld_demo").is_none());
+
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("mine.json");
+        let entry = |proprio: &str| {
+            format!(
+                r#"{{"mine": {{"format": "rlds", "image_key": "i", "instruction_key": "l", "fps": 1,
+                    "transform": {{"action_keys": ["a"], "gripper": "absolute"}}, "proprio": {proprio}}}}}"#
+            )
+        };
+        std::fs::write(&p, entry(r#"["s[0:3]", null, "g"]"#)).unwrap();
+        let got = Registry::with_file(&p)
+            .unwrap()
+            .get("mine")
+            .unwrap()
+            .1
+            .proprio
+            .clone();
+        assert_eq!(got.unwrap().entries().unwrap().len(), 3);
+        std::fs::write(&p, entry(r#"["s[0:3"]"#)).unwrap();
+        let e = Registry::with_file(&p).unwrap_err().to_string();
+        assert!(e.contains("dataset `mine`") && e.contains("`s[0:3`"), "{e}");
+        std::fs::write(&p, entry("7")).unwrap();
         assert!(Registry::with_file(&p).is_err());
     }
 }

@@ -1,12 +1,20 @@
-//! Action statistics and OpenVLA's bounds-q99 normalisation.
+//! Action and proprio statistics and OpenVLA's bounds-q99 normalisation.
 //!
 //! Statistics mirror OpenVLA `get_dataset_statistics` (`prismatic/vla/datasets/rlds/utils/
-//! data_utils.py`: mean, std (ddof 0), min, max, q01, q99 over all standardised transitions);
-//! the file layout mirrors its `dataset_statistics.json`: `{name: {action: {..., mask},
-//! num_transitions, num_trajectories}}`. Normalisation is `NormalizationType.BOUNDS_Q99`:
-//! `clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)` where `mask` (the gripper is not
-//! normalised: it stays in {0,1}), and 0 for dims where min == max.
+//! data_utils.py`: mean, std (ddof 0), min, max, q01, q99 over all standardised transitions, for
+//! the action and the proprio); the file layout mirrors its `dataset_statistics.json`:
+//! `{name: {action: {..., mask}, proprio: {...}, num_transitions, num_trajectories}}`.
+//! Normalisation is `NormalizationType.BOUNDS_Q99`: `clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1,
+//! -1, 1)` where `mask` (the gripper is not normalised: it stays in {0,1}), and 0 for dims where
+//! min == max.
+//!
+//! `proprio` is present only for datasets whose registry entry has a `proprio` spec
+//! ([`super::proprio`]); OpenVLA writes zeros shaped like the action when a dataset has no state
+//! keys, which carry no information, so the entry is left out instead. The proprio `mask` is
+//! omitted (an empty mask means every dim is normalised, as OpenVLA's
+//! `normalize_action_and_proprio` defaults a missing mask to all true).
 
+use super::proprio::ProprioRows;
 use super::transforms::{ActionOrder, ACTION_DIM, GRIPPER_DIM};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -27,7 +35,9 @@ pub struct DimStats {
     pub min: Vec<f32>,
     pub q01: Vec<f32>,
     pub q99: Vec<f32>,
-    /// Dims that are normalised (false: passed through, e.g. the absolute gripper).
+    /// Dims that are normalised (false: passed through, e.g. the absolute gripper). Empty (and
+    /// omitted from the JSON) means every dim, as for `proprio`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub mask: Vec<bool>,
 }
 
@@ -35,6 +45,10 @@ pub struct DimStats {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetStats {
     pub action: DimStats,
+    /// Statistics of the proprio rows (registry `proprio` spec), in the spec's order (not
+    /// affected by `action_order`); absent for datasets without a spec and in older files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio: Option<DimStats>,
     pub num_transitions: usize,
     pub num_trajectories: usize,
     /// Order of the action dims these statistics were computed in.
@@ -60,15 +74,9 @@ fn quantile_sorted(v: &[f32], q: f64) -> f32 {
     }
 }
 
-/// Statistics over standardised actions of every episode (`actions[e][t]`).
-pub fn compute_stats(
-    episodes: &[Vec<[f32; ACTION_DIM]>],
-    order: ActionOrder,
-) -> Result<DatasetStats> {
-    let n: usize = episodes.iter().map(Vec::len).sum();
-    if n == 0 {
-        return Err(Error::msg("no transitions to compute statistics over"));
-    }
+/// mean / std (ddof 0) / min / max / q01 / q99 per column of `n` rows of `dim` values;
+/// `col(d)` returns column `d`.
+fn dim_stats(n: usize, dim: usize, col: impl Fn(usize) -> Vec<f32>, mask: Vec<bool>) -> DimStats {
     let mut s = DimStats {
         mean: vec![],
         std: vec![],
@@ -76,10 +84,11 @@ pub fn compute_stats(
         min: vec![],
         q01: vec![],
         q99: vec![],
-        mask: (0..ACTION_DIM).map(|d| d != GRIPPER_DIM).collect(),
+        mask,
     };
-    for d in 0..ACTION_DIM {
-        let mut col: Vec<f32> = episodes.iter().flatten().map(|a| a[d]).collect();
+    for d in 0..dim {
+        let mut col = col(d);
+        debug_assert_eq!(col.len(), n);
         let mean = col.iter().map(|&x| f64::from(x)).sum::<f64>() / n as f64;
         let var = col
             .iter()
@@ -94,17 +103,68 @@ pub fn compute_stats(
         s.q01.push(quantile_sorted(&col, Q_LOW));
         s.q99.push(quantile_sorted(&col, Q_HIGH));
     }
+    s
+}
+
+/// Statistics over standardised actions of every episode (`actions[e][t]`); `proprio` is left
+/// `None` (see [`compute_proprio_stats`]).
+pub fn compute_stats(
+    episodes: &[Vec<[f32; ACTION_DIM]>],
+    order: ActionOrder,
+) -> Result<DatasetStats> {
+    let n: usize = episodes.iter().map(Vec::len).sum();
+    if n == 0 {
+        return Err(Error::msg("no transitions to compute statistics over"));
+    }
+    let mask = (0..ACTION_DIM).map(|d| d != GRIPPER_DIM).collect();
+    let col = |d: usize| episodes.iter().flatten().map(|a| a[d]).collect();
     Ok(DatasetStats {
-        action: s,
+        action: dim_stats(n, ACTION_DIM, col, mask),
+        proprio: None,
         num_transitions: n,
         num_trajectories: episodes.len(),
         action_order: order,
     })
 }
 
+/// Statistics over the proprio rows of every episode (all dims normalised: empty mask). Every
+/// episode must have the same width (`episodes[i]` is reported as episode i).
+pub fn compute_proprio_stats(episodes: &[ProprioRows]) -> Result<DimStats> {
+    let n: usize = episodes.iter().map(ProprioRows::len).sum();
+    let Some(first) = episodes.first() else {
+        return Err(Error::msg("no proprio rows to compute statistics over"));
+    };
+    if let Some((i, e)) = episodes
+        .iter()
+        .enumerate()
+        .find(|(_, e)| e.dim != first.dim)
+    {
+        return Err(Error::msg(format!(
+            "proprio: episode {i} has {} dims per step, episode 0 has {}",
+            e.dim, first.dim
+        )));
+    }
+    if n == 0 || first.dim == 0 {
+        return Err(Error::msg("no proprio rows to compute statistics over"));
+    }
+    let dim = first.dim;
+    let col = |d: usize| {
+        episodes
+            .iter()
+            .flat_map(|e| e.data.iter().skip(d).step_by(dim).copied())
+            .collect()
+    };
+    Ok(dim_stats(n, dim, col, Vec::new()))
+}
+
 impl DimStats {
     fn check(&self, a: &[f32]) {
         debug_assert_eq!(a.len(), self.q01.len());
+    }
+
+    /// Whether dim `d` is normalised (an empty mask: every dim).
+    fn masked(&self, d: usize) -> bool {
+        self.mask.get(d).copied().unwrap_or(true)
     }
 
     /// Bounds-q99 normalisation to [-1, 1] with clipping (OpenVLA BOUNDS_Q99).
@@ -113,7 +173,7 @@ impl DimStats {
         for (d, x) in a.iter_mut().enumerate() {
             if self.min[d] == self.max[d] {
                 *x = 0.0;
-            } else if self.mask[d] {
+            } else if self.masked(d) {
                 let (lo, hi) = (self.q01[d], self.q99[d]);
                 *x = (2.0 * (*x - lo) / (hi - lo + RANGE_EPS) - 1.0).clamp(-1.0, 1.0);
             }
@@ -125,7 +185,7 @@ impl DimStats {
     pub fn unnormalize(&self, a: &mut [f32]) {
         self.check(a);
         for (d, x) in a.iter_mut().enumerate() {
-            if self.mask[d] {
+            if self.masked(d) {
                 let (lo, hi) = (self.q01[d], self.q99[d]);
                 *x = 0.5 * (*x + 1.0) * (hi - lo) + lo;
             }
@@ -133,9 +193,11 @@ impl DimStats {
     }
 }
 
+/// Writes `norm_stats.json` atomically (temp file in the same directory, fsync, rename), so an
+/// interrupted `videovla stats` never leaves a truncated file behind.
 pub fn write_norm_stats(path: &Path, stats: &NormStats) -> Result<()> {
     let text = serde_json::to_string_pretty(stats).map_err(|e| Error::msg(e.to_string()))?;
-    std::fs::write(path, text + "\n").map_err(|e| Error::io(path, e))
+    super::latent_cache::write_atomic_synced(path, (text + "\n").as_bytes())
 }
 
 pub fn read_norm_stats(path: &Path) -> Result<NormStats> {
@@ -175,5 +237,48 @@ mod tests {
         for d in [0, 1, 2, 4, 5, 6] {
             assert!((b[d] - orig[d]).abs() < 1e-5, "dim {d}: {b:?}");
         }
+    }
+
+    #[test]
+    fn proprio_stats_serde_and_width_check() {
+        // Two episodes of 2-D proprio: dim 0 = 0..=10, dim 1 constant.
+        let rows = |r: std::ops::Range<i32>| ProprioRows {
+            dim: 2,
+            data: r.flat_map(|i| [i as f32, 3.0]).collect(),
+        };
+        let p = compute_proprio_stats(&[rows(0..4), rows(4..11)]).unwrap();
+        assert_eq!(p.mean, vec![5.0, 3.0]);
+        assert_eq!((p.min[0], p.max[0]), (0.0, 10.0));
+        assert_eq!((p.q01[0], p.q99[0]), (0.1, 9.9));
+        assert!(p.mask.is_empty());
+        let bad = ProprioRows {
+            dim: 3,
+            data: vec![0.0; 3],
+        };
+        let e = compute_proprio_stats(&[rows(0..2), bad])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("episode 1 has 3 dims") && e.contains("episode 0 has 2"),
+            "{e}"
+        );
+
+        let eps = vec![vec![[0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 1.0]; 2]];
+        let mut st = compute_stats(&eps, ActionOrder::TranslationFirst).unwrap();
+        // Without proprio the JSON is the pre-proprio layout (older readers, checkpoints).
+        let old = serde_json::to_value(&st).unwrap();
+        assert!(old.get("proprio").is_none());
+        assert_eq!(serde_json::from_value::<DatasetStats>(old).unwrap(), st);
+        st.proprio = Some(p.clone());
+        let v = serde_json::to_value(&st).unwrap();
+        assert!(v["proprio"].get("mask").is_none(), "proprio mask omitted");
+        assert_eq!(v["action"]["mask"].as_array().unwrap().len(), 7);
+        let back: DatasetStats = serde_json::from_value(v).unwrap();
+        assert_eq!(back, st);
+        // An empty mask normalises every dim (OpenVLA's default mask).
+        let mut x = [5.0, 3.0];
+        p.normalize(&mut x);
+        assert!(x[0].abs() < 1e-6, "the middle of q01..q99 -> 0: {x:?}");
+        assert_eq!(x[1], 0.0, "constant dim -> 0");
     }
 }

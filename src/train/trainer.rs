@@ -23,8 +23,10 @@ use crate::config::Config;
 use crate::data::latent_cache::{component_fingerprint, sha256_hex, LatentCache, LatentSample};
 use crate::data::registry::Registry;
 use crate::data::rlds::{Episode, ReadOptions};
-use crate::data::source::OpenedDataset;
-use crate::data::stats::{compute_stats, read_norm_stats, DimStats, NormStats};
+use crate::data::source::{Frames, OpenedDataset};
+use crate::data::stats::{
+    compute_proprio_stats, compute_stats, read_norm_stats, DimStats, NormStats,
+};
 use crate::data::transforms::{instruction, StdEpisode, ACTION_DIM};
 use crate::data::window::{make_windows, Window, WindowSpec};
 use crate::diffusion::noise::Rng;
@@ -444,7 +446,7 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
             stats_key,
         });
     }
-    let mut cache = EpisodeCache {
+    let cache = EpisodeCache {
         map: HashMap::new(),
         order: VecDeque::new(),
         cap: r.data.episode_cache,
@@ -456,16 +458,24 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
     let mut stats = NormStats::new();
     let mut instructions = BTreeSet::new();
     let order = r.data.window.action_order;
-    for d in 0..sets.len() {
+    for set in &sets {
         let mut eps = Vec::new();
-        let n = sets[d].ds.num_episodes();
+        let mut proprio = Vec::new();
+        let n = set.ds.num_episodes();
         for e in 0..n {
-            let ep = cache.get(&sets, d, e)?;
-            let key = &sets[d].ds.config.instruction_key;
+            // Instructions and statistics need no camera: read without frames (no video is
+            // decoded); windows read their episodes through the cache later.
+            let ep = set.ds.episode_with(e, Frames::None)?;
+            let key = &set.ds.config.instruction_key;
             for &s in ep.1.source_steps.iter() {
                 instructions.insert(instruction(&ep.0, key, s)?);
             }
-            if sets[d].train.contains(&e) && sets[d].stats_key == sets[d].ds.name {
+            if set.train.contains(&e) && set.stats_key == set.ds.name {
+                if given.is_none() {
+                    if let Some(rows) = set.ds.proprio(e, &ep.0, &ep.1)? {
+                        proprio.push(rows);
+                    }
+                }
                 eps.push(
                     ep.1.actions
                         .iter()
@@ -478,8 +488,8 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
                 );
             }
         }
-        let name = sets[d].ds.name.clone();
-        if sets[d].stats_key != name || sets[d].train.is_empty() {
+        let name = set.ds.name.clone();
+        if set.stats_key != name || set.train.is_empty() {
             continue;
         }
         let st = match given.as_ref().and_then(|g| g.get(&name)) {
@@ -490,7 +500,13 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
                         "data.norm_stats has no entry for `{name}`"
                     )));
                 }
-                compute_stats(&eps, order)?
+                let mut st = compute_stats(&eps, order)?;
+                if set.ds.config.proprio.is_some() {
+                    st.proprio = Some(compute_proprio_stats(&proprio).map_err(|e| {
+                        Error::msg(format!("{name} (training episodes in order): {e}"))
+                    })?);
+                }
+                st
             }
         };
         stats.insert(name, st);

@@ -2,6 +2,8 @@
 //! sheets with captions. Every file is written to a temporary name and renamed, so an
 //! interrupted run never leaves a half-written file under the final name.
 
+#[cfg(feature = "av1")]
+mod av1;
 pub mod decode;
 mod mp4;
 mod sheet;

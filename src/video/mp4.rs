@@ -260,37 +260,14 @@ pub(crate) fn avcc_to_annex_b(
     Ok(())
 }
 
-/// Decodes every frame of the H.264 track of an MP4 file to RGB.
+/// Decodes every frame of the video track (H.264, or AV1 with the `av1` feature) of an MP4 file
+/// to RGB, in presentation order.
 pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
-    let (mut reader, id) = open_video_track(path)?;
-    let (head, n) = {
-        let t = &reader.tracks()[&id];
-        (parameter_sets_annex_b(t, path)?, t.sample_count())
-    };
-    let mut dec = openh264::decoder::Decoder::new().map_err(h264_err)?;
-    let mut frames = Vec::with_capacity(n as usize);
-    let mut push = |yuv: &openh264::decoder::DecodedYUV<'_>| {
-        use openh264::formats::YUVSource;
-        let (w, h) = yuv.dimensions();
-        let mut rgb = vec![0u8; w * h * 3];
-        yuv.write_rgb8(&mut rgb);
-        frames.push(RgbImage::from_raw(w as u32, h as u32, rgb).expect("decoder buffer size"));
-    };
-    for i in 1..=n {
-        let s = reader
-            .read_sample(id, i)
-            .map_err(|e| mp4_err(path, e))?
-            .ok_or_else(|| Error::msg(format!("{}: sample {i} missing", path.display())))?;
-        let mut packet = if i == 1 { head.clone() } else { Vec::new() };
-        avcc_to_annex_b(&s.bytes, &mut packet, path, i)?;
-        if let Some(yuv) = dec.decode(&packet).map_err(h264_err)? {
-            push(&yuv);
-        }
+    let mut t = super::decode::VideoTrack::open(path)?;
+    if t.is_empty() {
+        return Err(Error::msg(format!("{}: the video track has no frames", path.display())));
     }
-    for yuv in dec.flush_remaining().map_err(h264_err)? {
-        push(&yuv);
-    }
-    Ok(frames)
+    t.frames(0, t.len() - 1)
 }
 
 #[cfg(test)]
