@@ -237,7 +237,6 @@ fn decodes_av1_video_features_like_lerobot() {
 }
 
 fn windows_through_the_registry(root: &std::path::Path) {
-
     // Through the registry into training windows.
     let od = OpenedDataset::open(
         root,

@@ -48,7 +48,11 @@ fn check_stream(name: &str) {
             let got = t.frames(first, last).unwrap();
             assert_eq!(got.len(), last - first + 1);
             for (k, f) in got.iter().enumerate() {
-                assert!(f == &all[first + k], "{name} frames({first}, {last}): frame {}", first + k);
+                assert!(
+                    f == &all[first + k],
+                    "{name} frames({first}, {last}): frame {}",
+                    first + k
+                );
             }
         }
     }

@@ -461,6 +461,9 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
     for set in &sets {
         let mut eps = Vec::new();
         let mut proprio = Vec::new();
+        // Proprio statistics are informational for training (the policy reads no state): a
+        // dataset whose state does not fit its registry spec trains without them, with a warning.
+        let mut proprio_ok = set.ds.config.proprio.is_some();
         let n = set.ds.num_episodes();
         for e in 0..n {
             // Instructions and statistics need no camera: read without frames (no video is
@@ -471,9 +474,14 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
                 instructions.insert(instruction(&ep.0, key, s)?);
             }
             if set.train.contains(&e) && set.stats_key == set.ds.name {
-                if given.is_none() {
-                    if let Some(rows) = set.ds.proprio(e, &ep.0, &ep.1)? {
-                        proprio.push(rows);
+                if given.is_none() && proprio_ok {
+                    match set.ds.proprio(e, &ep.0, &ep.1) {
+                        Ok(Some(rows)) => proprio.push(rows),
+                        Ok(None) => {}
+                        Err(err) => {
+                            tracing::warn!("no proprio statistics for `{}`: {err}", set.ds.name);
+                            proprio_ok = false;
+                        }
                     }
                 }
                 eps.push(
@@ -501,7 +509,7 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
                     )));
                 }
                 let mut st = compute_stats(&eps, order)?;
-                if set.ds.config.proprio.is_some() {
+                if proprio_ok {
                     st.proprio = Some(compute_proprio_stats(&proprio).map_err(|e| {
                         Error::msg(format!("{name} (training episodes in order): {e}"))
                     })?);

@@ -50,7 +50,9 @@ impl Av1Decoder {
         s.max_frame_delay = MAX_FRAME_DELAY;
         let mut ctx: Option<Dav1dContext> = None;
         // SAFETY: both pointers come from live locals; `ctx` is written on success.
-        let r = unsafe { dav1d::dav1d_open(Some(NonNull::from(&mut ctx)), Some(NonNull::from(&mut s))) };
+        let r = unsafe {
+            dav1d::dav1d_open(Some(NonNull::from(&mut ctx)), Some(NonNull::from(&mut s)))
+        };
         if r.0 != 0 || ctx.is_none() {
             return Err(dav1d_err("dav1d_open", r.0));
         }

@@ -98,7 +98,8 @@ fn read_moov(path: &Path) -> Result<Vec<u8>> {
     let bad = |why: String| Error::msg(format!("{}: not an MP4 file ({why})", path.display()));
     while at + BOX_HEADER as u64 <= len {
         let mut h = [0u8; BOX_HEADER + LARGE_SIZE];
-        f.seek(SeekFrom::Start(at)).map_err(|e| Error::io(path, e))?;
+        f.seek(SeekFrom::Start(at))
+            .map_err(|e| Error::io(path, e))?;
         let n = (len - at).min(h.len() as u64) as usize;
         f.read_exact(&mut h[..n]).map_err(|e| Error::io(path, e))?;
         let (head, size) = match u32::from_be_bytes([h[0], h[1], h[2], h[3]]) {
@@ -110,7 +111,9 @@ fn read_moov(path: &Path) -> Result<Vec<u8>> {
             s => (BOX_HEADER as u64, u64::from(s)),
         };
         if size < head || at + size > len {
-            return Err(bad(format!("box at offset {at} has size {size}, file is {len} bytes")));
+            return Err(bad(format!(
+                "box at offset {at} has size {size}, file is {len} bytes"
+            )));
         }
         if &h[4..8] == b"moov" {
             if size - head > MAX_MOOV_BYTES {
@@ -293,7 +296,10 @@ impl VideoTrack {
         let codec = match kind {
             VideoCodec::Av1 => {
                 let av1c = entry.av1c.as_deref().ok_or_else(|| {
-                    Error::msg(format!("{}: av01 sample entry without av1C box", path.display()))
+                    Error::msg(format!(
+                        "{}: av01 sample entry without av1C box",
+                        path.display()
+                    ))
                 })?;
                 Codec::Av1 {
                     config_obus: av1c_config_obus(av1c, path)?.to_vec(),
@@ -353,9 +359,14 @@ impl VideoTrack {
                 decode_h264(&mut self.reader, self.track, &self.path, head, start, end)?
             }
             #[cfg(feature = "av1")]
-            Codec::Av1 { config_obus } => {
-                decode_av1(&mut self.reader, self.track, &self.path, config_obus, start, end)?
-            }
+            Codec::Av1 { config_obus } => decode_av1(
+                &mut self.reader,
+                self.track,
+                &self.path,
+                config_obus,
+                start,
+                end,
+            )?,
             #[cfg(not(feature = "av1"))]
             Codec::Av1 { .. } => unreachable!("refused by open without the av1 feature"),
         };
@@ -396,7 +407,8 @@ fn read_sample(reader: &mut Reader, track: u32, path: &Path, s: u32) -> Result<:
 /// delay (LeRobot's `vcodec="h264"`: `has_b_frames=1`, g=2) leaks picture buffers until the
 /// fourth GOP fails with `dsOutOfMemory` (16384, "PrefetchPic ERROR"); the remaining pictures are
 /// taken by `flush_remaining` at the end instead.
-pub(crate) fn openh264_decoder() -> std::result::Result<openh264::decoder::Decoder, openh264::Error> {
+pub(crate) fn openh264_decoder() -> std::result::Result<openh264::decoder::Decoder, openh264::Error>
+{
     use openh264::decoder::{Decoder, DecoderConfig, Flush};
     Decoder::with_api_config(
         openh264::OpenH264API::from_source(),
@@ -504,19 +516,19 @@ pub(crate) fn yuv420_to_rgb(
     let [vr, ug, vg, ub, yc] = YUV_COEFFS_Q13;
     let mulhi = |a: i32, b: i32| (a * b) >> 16;
     let mut rgb = vec![0u8; w * h * 3];
-    for row in 0..h {
-        for col in 0..w {
-            let yy = mulhi((i32::from(y[row * sy + col]) << 3) - Y_OFFSET_Q3, yc);
-            let cu = (i32::from(u[(row / 2) * su + col / 2]) << 3) - C_OFFSET_Q3;
-            let cv = (i32::from(v[(row / 2) * sv + col / 2]) << 3) - C_OFFSET_Q3;
-            let px = [
-                yy + mulhi(cv, vr),
-                yy - mulhi(cu, ug) - mulhi(cv, vg),
-                yy + mulhi(cu, ub),
-            ];
-            let o = (row * w + col) * 3;
-            for c in 0..3 {
-                rgb[o + c] = px[c].clamp(0, 255) as u8;
+    for (row, out) in rgb.chunks_exact_mut(w * 3).enumerate() {
+        let yr = &y[row * sy..row * sy + w];
+        let (ur, vr_) = (&u[(row / 2) * su..], &v[(row / 2) * sv..]);
+        // Two luma samples share one chroma sample: its three terms are computed once.
+        for (c, (ys, px)) in yr.chunks(2).zip(out.chunks_mut(6)).enumerate() {
+            let cu = (i32::from(ur[c]) << 3) - C_OFFSET_Q3;
+            let cv = (i32::from(vr_[c]) << 3) - C_OFFSET_Q3;
+            let (dr, dg, db) = (mulhi(cv, vr), -mulhi(cu, ug) - mulhi(cv, vg), mulhi(cu, ub));
+            for (&yv, o) in ys.iter().zip(px.chunks_exact_mut(3)) {
+                let yy = mulhi((i32::from(yv) << 3) - Y_OFFSET_Q3, yc);
+                o[0] = (yy + dr).clamp(0, 255) as u8;
+                o[1] = (yy + dg).clamp(0, 255) as u8;
+                o[2] = (yy + db).clamp(0, 255) as u8;
             }
         }
     }
@@ -605,7 +617,10 @@ mod tests {
         std::fs::write(&p, fake_mp4(b"av01", &[0x81, 0, 0x0c, 0, 0x0a, 1, 0])).unwrap();
         let e = video_sample_entry(&p).unwrap();
         assert_eq!((e.width, e.height), (80, 64));
-        assert_eq!(av1c_config_obus(e.av1c.as_ref().unwrap(), &p).unwrap(), &[0x0a, 1, 0]);
+        assert_eq!(
+            av1c_config_obus(e.av1c.as_ref().unwrap(), &p).unwrap(),
+            &[0x0a, 1, 0]
+        );
         assert!(av1c_config_obus(&[0x01, 0, 0, 0], &p).is_err());
         assert_eq!(sniff_codec(&p).unwrap(), VideoCodec::Av1);
         // No mvhd/tkhd: the demuxer's error, or without the `av1` feature the rebuild hint.
@@ -613,7 +628,10 @@ mod tests {
         if AV1_SUPPORTED {
             assert!(err.contains("a.mp4") && err.contains("mp4"), "{err}");
         } else {
-            assert!(err.contains("AV1") && err.contains("--features av1"), "{err}");
+            assert!(
+                err.contains("AV1") && err.contains("--features av1"),
+                "{err}"
+            );
         }
         let h = dir.path().join("h.mp4");
         std::fs::write(&h, fake_mp4(b"hvc1", &[])).unwrap();

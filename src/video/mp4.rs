@@ -265,7 +265,10 @@ pub(crate) fn avcc_to_annex_b(
 pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
     let mut t = super::decode::VideoTrack::open(path)?;
     if t.is_empty() {
-        return Err(Error::msg(format!("{}: the video track has no frames", path.display())));
+        return Err(Error::msg(format!(
+            "{}: the video track has no frames",
+            path.display()
+        )));
     }
     t.frames(0, t.len() - 1)
 }
