@@ -6,39 +6,16 @@ mod common;
 
 use std::sync::Arc;
 use videovla::data::loader::{Loader, LoaderConfig, MixtureEntry};
-use videovla::data::registry::Registry;
-use videovla::data::rlds::ReadOptions;
-use videovla::data::source::OpenedDataset;
 use videovla::data::stats::{compute_stats, read_norm_stats, NormStats};
 use videovla::data::transforms::{ActionOrder, ACTION_DIM};
 use videovla::data::window::{make_windows, WindowSpec};
-
-fn open(name: &str) -> OpenedDataset {
-    OpenedDataset::open(
-        &common::fixture("rlds"),
-        name,
-        &Registry::builtin(),
-        ReadOptions::default(),
-    )
-    .unwrap()
-}
-
-fn close(what: &str, got: &[f32], want: &[f32], tol: f32) {
-    assert_eq!(got.len(), want.len(), "{what}");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (g - w).abs() <= tol * (1.0 + w.abs()),
-            "{what}[{i}]: {g} vs {w}"
-        );
-    }
-}
 
 #[test]
 fn standardisation_stats_and_normalisation_match_reference() {
     let m = common::manifest("rlds");
     let refs = common::load_tensors(&common::fixture("rlds/reference.safetensors"));
     for (name, d) in m["datasets"].as_object().unwrap() {
-        let ds = open(name);
+        let ds = common::open_rlds(name);
         let mut all = Vec::new();
         for i in 0..ds.num_episodes() {
             let (_, std) = ds.episode(i).unwrap();
@@ -62,12 +39,12 @@ fn standardisation_stats_and_normalisation_match_reference() {
                 .map(|v| v.as_f64().unwrap() as f32)
                 .collect()
         };
-        close(&format!("{name} mean"), &st.action.mean, &vec("mean"), 1e-5);
-        close(&format!("{name} std"), &st.action.std, &vec("std"), 1e-5);
+        common::assert_close(&format!("{name} mean"), &st.action.mean, &vec("mean"), 1e-5);
+        common::assert_close(&format!("{name} std"), &st.action.std, &vec("std"), 1e-5);
         assert_eq!(st.action.min, vec("min"), "{name} min");
         assert_eq!(st.action.max, vec("max"), "{name} max");
-        close(&format!("{name} q01"), &st.action.q01, &vec("q01"), 1e-6);
-        close(&format!("{name} q99"), &st.action.q99, &vec("q99"), 1e-6);
+        common::assert_close(&format!("{name} q01"), &st.action.q01, &vec("q01"), 1e-6);
+        common::assert_close(&format!("{name} q99"), &st.action.q99, &vec("q99"), 1e-6);
         let mask: Vec<bool> = r["action"]["mask"]
             .as_array()
             .unwrap()
@@ -95,14 +72,14 @@ fn standardisation_stats_and_normalisation_match_reference() {
                 st.action.normalize(&mut a);
                 got.extend(a);
             }
-            close(&format!("{name} ep{i} normalised"), &got, &want, 1e-5);
+            common::assert_close(&format!("{name} ep{i} normalised"), &got, &want, 1e-5);
         }
     }
 }
 
 #[test]
 fn windows_pad_and_mask_at_episode_end() {
-    let ds = open("bridge_orig");
+    let ds = common::open_rlds("bridge_orig");
     let (raw, std) = ds.episode(1).unwrap();
     let n = std.actions.len();
     let spec = WindowSpec {
@@ -159,11 +136,11 @@ fn mixture_loader_is_deterministic_and_bounded() {
     let mix = || {
         vec![
             MixtureEntry {
-                dataset: Arc::new(open("fractal20220817_data")),
+                dataset: Arc::new(common::open_rlds("fractal20220817_data")),
                 weight: 1.0,
             },
             MixtureEntry {
-                dataset: Arc::new(open("bridge_orig")),
+                dataset: Arc::new(common::open_rlds("bridge_orig")),
                 weight: 2.0,
             },
         ]

@@ -11,16 +11,6 @@ use videovla::data::rlds::{ReadOptions, Values};
 use videovla::data::source::{Frames, OpenedDataset};
 use videovla::data::stats::{compute_proprio_stats, read_norm_stats, DimStats};
 
-fn open_rlds(name: &str) -> OpenedDataset {
-    OpenedDataset::open(
-        &common::fixture("rlds"),
-        name,
-        &Registry::builtin(),
-        ReadOptions::default(),
-    )
-    .unwrap()
-}
-
 fn floats(v: &serde_json::Value) -> Vec<f32> {
     v.as_array()
         .unwrap()
@@ -29,25 +19,15 @@ fn floats(v: &serde_json::Value) -> Vec<f32> {
         .collect()
 }
 
-fn close(what: &str, got: &[f32], want: &[f32], tol: f32) {
-    assert_eq!(got.len(), want.len(), "{what}: dims");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (g - w).abs() <= tol * (1.0 + w.abs()),
-            "{what}[{i}]: {g} vs numpy {w}"
-        );
-    }
-}
-
 /// `got` against a numpy `{mean, std, max, min, q01, q99}` object.
 fn check_stats(what: &str, got: &DimStats, want: &serde_json::Value) {
-    close(
+    common::assert_close(
         &format!("{what} mean"),
         &got.mean,
         &floats(&want["mean"]),
         1e-5,
     );
-    close(
+    common::assert_close(
         &format!("{what} std"),
         &got.std,
         &floats(&want["std"]),
@@ -55,13 +35,13 @@ fn check_stats(what: &str, got: &DimStats, want: &serde_json::Value) {
     );
     assert_eq!(got.min, floats(&want["min"]), "{what} min");
     assert_eq!(got.max, floats(&want["max"]), "{what} max");
-    close(
+    common::assert_close(
         &format!("{what} q01"),
         &got.q01,
         &floats(&want["q01"]),
         1e-6,
     );
-    close(
+    common::assert_close(
         &format!("{what} q99"),
         &got.q99,
         &floats(&want["q99"]),
@@ -97,7 +77,7 @@ fn rlds_proprio_rows_and_stats_match_numpy() {
     let m = common::manifest("rlds");
     let refs = common::load_tensors(&common::fixture("rlds/reference.safetensors"));
     for (name, d) in m["datasets"].as_object().unwrap() {
-        let ds = open_rlds(name);
+        let ds = common::open_rlds(name);
         let mut all = Vec::new();
         for i in 0..ds.num_episodes() {
             let (raw, std) = ds.episode_with(i, Frames::None).unwrap();
@@ -269,7 +249,7 @@ fn lerobot_stats_match_numpy_without_decoding_video() {
         let p = st.proprio.as_ref().unwrap();
         assert_eq!(p.min, floats(&own["min"]), "{key}: lerobot's min");
         assert_eq!(p.max, floats(&own["max"]), "{key}: lerobot's max");
-        close(
+        common::assert_close(
             &format!("{key}: lerobot's mean"),
             &p.mean,
             &floats(&own["mean"]),
@@ -323,7 +303,7 @@ fn windows_read_only_the_primary_camera() {
     );
 
     // RLDS: the primary camera of bridge_orig's four.
-    let b = open_rlds("bridge_orig");
+    let b = common::open_rlds("bridge_orig");
     let cams = |f: Frames| -> Vec<String> {
         let ep = b.raw_episode_with(0, f).unwrap();
         ep.steps

@@ -90,3 +90,25 @@ pub fn stdout(o: &Output) -> String {
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
+
+/// The RLDS fixture dataset `name` (`tests/fixtures/rlds`) through the built-in registry.
+pub fn open_rlds(name: &str) -> videovla::data::source::OpenedDataset {
+    videovla::data::source::OpenedDataset::open(
+        &fixture("rlds"),
+        name,
+        &videovla::data::registry::Registry::builtin(),
+        videovla::data::rlds::ReadOptions::default(),
+    )
+    .unwrap()
+}
+
+/// Asserts `|got - want| <= tol * (1 + |want|)` element-wise, naming `what` and the index.
+pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: dims");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= tol * (1.0 + w.abs()),
+            "{what}[{i}]: {g} vs reference {w}"
+        );
+    }
+}
