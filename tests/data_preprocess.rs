@@ -235,6 +235,74 @@ fn resume_redoes_missing_truncated_and_unrecorded_shards() {
     assert!(e.contains("another config"), "{e}");
 }
 
+/// Shards are recorded by appending to `shards.jsonl`, not by rewriting `index.json`; reading
+/// merges the journal (a torn last line is an unrecorded shard, a bad middle line an error) and a
+/// finished run folds it back into the index.
+#[test]
+fn shards_are_journaled_and_folded_into_the_index() {
+    use videovla::data::latent_cache::{ShardKind, INDEX_FILE, JOURNAL_FILE};
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("cache");
+    let cfg = config(&out);
+    run(&cfg, &RunOptions::default()).unwrap();
+    assert!(
+        !out.join(JOURNAL_FILE).exists(),
+        "a finished run leaves no journal"
+    );
+    let full = CacheIndex::read(&out).unwrap();
+    let index_bytes = std::fs::read(out.join(INDEX_FILE)).unwrap();
+
+    // As after an interrupted run: the index knows shards 0-1, the journal shard 2, and the
+    // append of shard 3's line was cut short.
+    let mut idx = full.clone();
+    idx.shards.truncate(2);
+    idx.write(&out).unwrap();
+    let head = std::fs::read(out.join(INDEX_FILE)).unwrap();
+    idx.record(&out, ShardKind::Video, full.shards[2].clone())
+        .unwrap();
+    assert_eq!(
+        std::fs::read(out.join(INDEX_FILE)).unwrap(),
+        head,
+        "index untouched by record"
+    );
+    let torn = format!(
+        "{{\"kind\":\"video\",\"entry\":{{\"file\":\"{}\"",
+        full.shards[3].file
+    );
+    let mut j = std::fs::OpenOptions::new()
+        .append(true)
+        .open(out.join(JOURNAL_FILE))
+        .unwrap();
+    std::io::Write::write_all(&mut j, torn.as_bytes()).unwrap();
+    drop(j);
+    let merged = CacheIndex::read(&out).unwrap();
+    assert_eq!(merged.shards, full.shards[..3].to_vec());
+
+    let r = run(&cfg, &RunOptions::default()).unwrap();
+    assert_eq!((r.shards_written, r.shards_skipped), (1, 3));
+    assert!(!out.join(JOURNAL_FILE).exists());
+    let now = std::fs::read_to_string(out.join(INDEX_FILE)).unwrap();
+    let once = String::from_utf8(index_bytes).unwrap();
+    if now != once {
+        let at = now
+            .bytes()
+            .zip(once.bytes())
+            .position(|(a, b)| a != b)
+            .unwrap_or(0);
+        panic!(
+            "index differs from one run's at byte {at}: {:?} vs {:?}",
+            &now[at.saturating_sub(80)..(at + 80).min(now.len())],
+            &once[at.saturating_sub(80)..(at + 80).min(once.len())]
+        );
+    }
+    verify(&out).unwrap();
+
+    // A damaged line that is not the last one is reported with its line number.
+    std::fs::write(out.join(JOURNAL_FILE), format!("{{oops\n{torn}}}}}\n")).unwrap();
+    let e = CacheIndex::read(&out).unwrap_err().to_string();
+    assert!(e.contains(JOURNAL_FILE) && e.contains("line 1"), "{e}");
+}
+
 #[test]
 fn flipped_byte_fails_verify_naming_the_shard() {
     let tmp = tempfile::tempdir().unwrap();

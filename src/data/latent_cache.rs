@@ -7,6 +7,7 @@
 //! index.json                  CacheIndex: identity (VAE/T5 fingerprints, config hash, norm-stats
 //!                             hash), shapes, every sample's metadata, the instruction table and
 //!                             the completed shards (file, sample range, bytes, sha256)
+//! shards.jsonl                shards completed since index.json was written (during a run only)
 //! text-00000.safetensors      `embeddings` f32 [n, L, D]: T5 output of instructions
 //!                             [k·text_shard_size, ...) of the instruction table (one row per
 //!                             *unique* instruction)
@@ -22,10 +23,14 @@
 //!     sample_index  i64 [n]              global sample index (checked by `verify`)
 //! ```
 //!
-//! Every file is written to a temporary name in the same directory, fsynced and renamed; the
-//! index is rewritten the same way after each shard, so an interrupted run leaves only
+//! Every file is written to a temporary name in the same directory, fsynced and renamed. A
+//! finished shard is then recorded by appending one fsynced line to `shards.jsonl` (the journal),
+//! not by rewriting the index (~125 bytes of per-sample metadata a window, 125 MB for a million):
+//! reading the index merges the journal, and the index is rewritten in full, journal folded in
+//! and removed, only at the start and the end of a run. So an interrupted run leaves only
 //! complete, recorded shards (a restart skips them and redoes the rest; a recorded shard whose
-//! file is missing or has the wrong size is redone too).
+//! file is missing or has the wrong size is redone too; a torn last journal line is a shard
+//! that was not recorded).
 //!
 //! # Reading (the trainer's API)
 //!
@@ -60,6 +65,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 pub const INDEX_FILE: &str = "index.json";
+/// Shards completed since `index.json` was last written, one JSON line each.
+pub const JOURNAL_FILE: &str = "shards.jsonl";
 pub const FORMAT: &str = "videovla-latent-cache";
 pub const FORMAT_VERSION: u32 = 1;
 /// Tensor names inside a video shard.
@@ -101,6 +108,30 @@ pub struct ShardEntry {
     pub count: usize,
     pub bytes: u64,
     pub sha256: String,
+}
+
+/// Which list of [`CacheIndex`] a shard belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShardKind {
+    Video,
+    Text,
+}
+
+/// One line of `shards.jsonl`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JournalLine {
+    kind: ShardKind,
+    entry: ShardEntry,
+}
+
+/// Replaces the entry with the same `start`, keeping the list sorted by `start`.
+fn insert_sorted(list: &mut Vec<ShardEntry>, e: ShardEntry) {
+    match list.binary_search_by_key(&e.start, |x| x.start) {
+        Ok(i) => list[i] = e,
+        Err(i) => list.insert(i, e),
+    }
 }
 
 /// Identity of a frozen component.
@@ -189,9 +220,10 @@ impl CacheIndex {
     pub fn is_complete(&self) -> bool {
         self.shards.len() == self.num_shards() && self.text_shards.len() == self.num_text_shards()
     }
+    /// Reads `index.json` with the shards of `shards.jsonl` merged in.
     pub fn read(dir: &Path) -> Result<Self> {
         let p = dir.join(INDEX_FILE);
-        let idx: Self = crate::error::read_json(&p)?;
+        let mut idx: Self = crate::error::read_json(&p)?;
         if idx.format != FORMAT || idx.version != FORMAT_VERSION {
             return Err(Error::msg(format!(
                 "{}: format `{}` v{}, expected `{FORMAT}` v{FORMAT_VERSION}",
@@ -200,13 +232,72 @@ impl CacheIndex {
                 idx.version
             )));
         }
+        let j = dir.join(JOURNAL_FILE);
+        let text = match std::fs::read_to_string(&j) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(idx),
+            Err(e) => return Err(Error::io(&j, e)),
+        };
+        let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+        for (n, line) in lines.iter().enumerate() {
+            match serde_json::from_str::<JournalLine>(line) {
+                Ok(JournalLine { kind, entry }) => insert_sorted(idx.list_mut(kind), entry),
+                // The append of the last line was cut short: that shard was never recorded.
+                Err(_) if n + 1 == lines.len() && !text.ends_with('\n') => {
+                    tracing::warn!("{}: ignoring a torn last line", j.display());
+                }
+                Err(e) => {
+                    return Err(Error::msg(format!(
+                        "{}: line {}: {e} (expected {{\"kind\": \"video\"|\"text\", \"entry\": \
+                         {{file, start, count, bytes, sha256}}}})",
+                        j.display(),
+                        n + 1
+                    )))
+                }
+            }
+        }
         Ok(idx)
     }
-    /// Writes `index.json` atomically (temp file, fsync, rename).
+
+    fn list_mut(&mut self, kind: ShardKind) -> &mut Vec<ShardEntry> {
+        match kind {
+            ShardKind::Video => &mut self.shards,
+            ShardKind::Text => &mut self.text_shards,
+        }
+    }
+
+    /// Writes `index.json` atomically (temp file, fsync, rename); the journal, now folded in,
+    /// is removed.
     pub fn write(&self, dir: &Path) -> Result<()> {
         let bytes = serde_json::to_vec_pretty(self)
             .map_err(|e| Error::msg(format!("serialising the cache index: {e}")))?;
-        write_atomic_synced(&dir.join(INDEX_FILE), &bytes)
+        write_atomic_synced(&dir.join(INDEX_FILE), &bytes)?;
+        let j = dir.join(JOURNAL_FILE);
+        match std::fs::remove_file(&j) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(&j, e)),
+            _ => Ok(()),
+        }
+    }
+
+    /// Records a completed shard (its file already in place): in memory, and as one fsynced
+    /// line appended to `shards.jsonl` (constant work per shard, whatever the index size).
+    pub fn record(&mut self, dir: &Path, kind: ShardKind, entry: ShardEntry) -> Result<()> {
+        let j = dir.join(JOURNAL_FILE);
+        let mut line = serde_json::to_string(&JournalLine {
+            kind,
+            entry: entry.clone(),
+        })
+        .map_err(|e| Error::msg(format!("serialising a journal line: {e}")))?;
+        line.push('\n');
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&j)
+            .map_err(|e| Error::io(&j, e))?;
+        f.write_all(line.as_bytes()).map_err(|e| Error::io(&j, e))?;
+        f.sync_all().map_err(|e| Error::io(&j, e))?;
+        insert_sorted(self.list_mut(kind), entry);
+        Ok(())
     }
 }
 

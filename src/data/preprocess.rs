@@ -30,9 +30,9 @@
 
 use super::latent_cache::{
     component_fingerprint, file_fingerprint, safetensors_bytes, sha256_hex, write_atomic_synced,
-    CacheIndex, ComponentId, SampleMeta, SampleShapes, ShardEntry, FORMAT, FORMAT_VERSION,
-    T_ACTIONS, T_ACTIONS_RAW, T_ACTION_MASK, T_EMBEDDINGS, T_FRAME_MASK, T_INSTRUCTION, T_LOGVAR,
-    T_MEAN, T_SAMPLE,
+    CacheIndex, ComponentId, SampleMeta, SampleShapes, ShardEntry, ShardKind, FORMAT,
+    FORMAT_VERSION, T_ACTIONS, T_ACTIONS_RAW, T_ACTION_MASK, T_EMBEDDINGS, T_FRAME_MASK,
+    T_INSTRUCTION, T_LOGVAR, T_MEAN, T_SAMPLE,
 };
 use super::registry::Registry;
 use super::rlds::ReadOptions;
@@ -447,8 +447,7 @@ pub fn run(cfg: &PreprocessConfig, opts: &RunOptions) -> Result<RunReport> {
             let emb = Tensor::cat(&rows, 0)?;
             let file = CacheIndex::text_file(k);
             let entry = write_shard(out, &file, start, count, &[(T_EMBEDDINGS, &emb)])?;
-            insert_sorted(&mut idx.text_shards, entry);
-            idx.write(out)?;
+            idx.record(out, ShardKind::Text, entry)?;
             report.text_shards_written += 1;
         }
         drop(t5);
@@ -487,13 +486,14 @@ pub fn run(cfg: &PreprocessConfig, opts: &RunOptions) -> Result<RunReport> {
             let tensors = encode_shard(&p, &vae, &idx.samples[start..start + count], start)?;
             let named: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (*n, t)).collect();
             let entry = write_shard(out, &CacheIndex::shard_file(k), start, count, &named)?;
-            insert_sorted(&mut idx.shards, entry);
-            idx.write(out)?;
+            idx.record(out, ShardKind::Video, entry)?;
             report.shards_written += 1;
             bar.inc(count as u64);
         }
         bar.finish_and_clear();
     }
+    // Fold the journal into the index: a finished cache is index.json + its shard files.
+    idx.write(out)?;
     tracing::info!(
         "{}: {} windows in {} shards ({} written), {} instructions",
         out.display(),
@@ -503,12 +503,6 @@ pub fn run(cfg: &PreprocessConfig, opts: &RunOptions) -> Result<RunReport> {
         report.instructions
     );
     Ok(report)
-}
-
-fn insert_sorted(list: &mut Vec<ShardEntry>, e: ShardEntry) {
-    list.retain(|x| x.start != e.start);
-    list.push(e);
-    list.sort_by_key(|x| x.start);
 }
 
 /// Leftovers of an interrupted write (`.NAME.tmp-PID`).
