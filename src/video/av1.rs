@@ -5,7 +5,7 @@
 //! decodes on a worker pool), but with a single frame context rav1d 1.1 turns *any* decode error
 //! into a process abort (its `on_error` unwraps a frame header `rav1d_decode_frame_exit` already
 //! took, and the panic cannot unwind through the C ABI: memorysafety/rav1d#1497); with two, a
-//! corrupt stream comes back as `EINVAL` (tests/data_lerobot.rs `corrupt_av1_is_an_error_not_an_abort`).
+//! corrupt stream comes back as `EINVAL` (tests/video_decode.rs `corrupt_av1_is_an_error_not_an_abort`).
 //! Pictures are 8-bit 4:2:0 (what LeRobot writes: `libsvtav1`, `yuv420p`) and are converted to
 //! RGB8 with the same FFmpeg-compatible converter as H.264 ([`super::decode`]). Film grain is
 //! applied (dav1d's default, and FFmpeg's). Other layouts or bit depths are reported, not guessed.
