@@ -14,6 +14,8 @@ pub mod eval;
 pub mod models;
 pub mod pipeline;
 pub mod serve;
+#[cfg(test)]
+pub(crate) mod test_util;
 pub mod train;
 pub mod util;
 pub mod video;

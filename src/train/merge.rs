@@ -268,21 +268,6 @@ mod tests {
 
     fn cfg() -> TransformerConfig {
         TransformerConfig {
-            num_attention_heads: 2,
-            attention_head_dim: 16,
-            in_channels: 8,
-            out_channels: 4,
-            time_embed_dim: 16,
-            text_embed_dim: 12,
-            num_layers: 2,
-            sample_width: 8,
-            sample_height: 8,
-            sample_frames: 9,
-            max_text_seq_length: 5,
-            use_rotary_positional_embeddings: true,
-            use_learned_positional_embeddings: true,
-            num_action_tokens: 6,
-            rope_grid: crate::models::transformer::RopeGrid::Integer,
             lora: Some(LoraConfig {
                 rank: 3,
                 alpha: 5.0,
@@ -292,7 +277,7 @@ mod tests {
                     .collect(),
                 dropout: 0.0,
             }),
-            ..Default::default()
+            ..crate::test_util::tiny_transformer(6)
         }
     }
 

@@ -328,14 +328,7 @@ mod tests {
         let p = TrainParams::new(init, vec!["*".into()], 0, DType::F32);
         let _m = Transformer::new(&c, p.var_builder(&Device::Cpu)).unwrap();
         let sd = p.state_dict().unwrap();
-        let d = (&sd["action_proj.weight"] - &w)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(&sd["action_proj.weight"], &w);
         assert_eq!(d, 0.0);
         let a = fresh_tensor("x.weight", &[4, 4], 9, &Device::Cpu).unwrap();
         let b = fresh_tensor("x.weight", &[4, 4], 9, &Device::Cpu).unwrap();

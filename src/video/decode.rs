@@ -354,7 +354,7 @@ impl VideoTrack {
             .iter()
             .find(|&&s| s > hi)
             .map_or(n as u32, |&s| s - 1);
-        let out = match &self.codec {
+        let mut out = match &self.codec {
             Codec::H264 { head } => {
                 decode_h264(&mut self.reader, self.track, &self.path, head, start, end)?
             }
@@ -384,12 +384,10 @@ impl VideoTrack {
                 ranks.len()
             )));
         }
-        let mut frames = Vec::with_capacity(last - first + 1);
-        for k in first..=last {
-            let j = ranks.binary_search(&k).expect("rank decoded");
-            frames.push(out[j].clone());
-        }
-        Ok(frames)
+        // Ranks first..=last are all decoded and ascending, so they are one run of `out`: moved
+        // out, not copied.
+        let j = ranks.binary_search(&first).expect("rank decoded");
+        Ok(out.drain(j..j + (last - first + 1)).collect())
     }
 }
 

@@ -310,25 +310,10 @@ mod tests {
         }
         // Non-contiguous input and bf16 go through the same op.
         let xt = x.t().unwrap();
-        let d = (gelu_tanh(&xt).unwrap() - xt.gelu().unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(&gelu_tanh(&xt).unwrap(), &xt.gelu().unwrap());
         assert!(d < 1e-5, "{d}");
         let xb = x.to_dtype(DType::BF16).unwrap();
-        let d = (gelu_tanh(&xb).unwrap().to_dtype(DType::F32).unwrap()
-            - xb.gelu().unwrap().to_dtype(DType::F32).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+        let d = crate::test_util::max_abs_diff(&gelu_tanh(&xb).unwrap(), &xb.gelu().unwrap());
         // One bf16 ulp at |y| ≤ 1e4.
         assert!(d <= 64.0, "{d}");
     }

@@ -431,14 +431,7 @@ mod tests {
     }
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(a, b);
         d / b
             .abs()
             .unwrap()
@@ -534,23 +527,15 @@ mod tests {
         let (k2, v2) = ((&k + &bump).unwrap(), (&v + &bump).unwrap());
         let a = attention(&q, &k, &v, 0.3, Some(lim)).unwrap();
         let c = attention(&q, &k2, &v2, 0.3, Some(lim)).unwrap();
-        let d = (a.narrow(1, 0, lim).unwrap() - c.narrow(1, 0, lim).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(
+            &a.narrow(1, 0, lim).unwrap(),
+            &c.narrow(1, 0, lim).unwrap(),
+        );
         assert_eq!(d, 0.0);
-        let d = (a.narrow(1, lim, s - lim).unwrap() - c.narrow(1, lim, s - lim).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(
+            &a.narrow(1, lim, s - lim).unwrap(),
+            &c.narrow(1, lim, s - lim).unwrap(),
+        );
         assert!(d > 1e-3, "action queries see the action keys");
     }
 

@@ -331,14 +331,7 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (2, 5, 16), &Device::Cpu).unwrap();
         let y = l.forward(&x).unwrap();
         let y0 = l.base().forward(&x).unwrap();
-        let d = (y - y0)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(&y, &y0);
         assert_eq!(d, 0.0);
     }
 
@@ -361,14 +354,7 @@ mod tests {
         let merged = (w + (b.matmul(&a).unwrap() * 2.0).unwrap()).unwrap();
         let want = x.matmul(&merged.t().unwrap()).unwrap();
         let got = l.forward(&x).unwrap();
-        let d = (got - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_util::max_abs_diff(&got, &want);
         assert!(d < 1e-4, "{d}");
     }
 

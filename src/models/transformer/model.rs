@@ -851,26 +851,7 @@ mod tests {
     use crate::models::transformer::load::expected_shapes;
     use candle_nn::{Init, VarMap};
 
-    fn tiny(actions: usize) -> TransformerConfig {
-        TransformerConfig {
-            num_attention_heads: 2,
-            attention_head_dim: 16,
-            in_channels: 8,
-            out_channels: 4,
-            time_embed_dim: 16,
-            text_embed_dim: 12,
-            num_layers: 2,
-            sample_width: 8,
-            sample_height: 8,
-            sample_frames: 9,
-            max_text_seq_length: 5,
-            use_rotary_positional_embeddings: true,
-            use_learned_positional_embeddings: true,
-            num_action_tokens: actions,
-            rope_grid: crate::models::transformer::RopeGrid::Integer,
-            ..Default::default()
-        }
-    }
+    use crate::test_util::tiny_transformer as tiny;
 
     /// Random VarMap-backed model (every tensor random, so nothing hides behind zeros).
     fn build(cfg: &TransformerConfig) -> (Transformer, VarMap) {
@@ -923,18 +904,7 @@ mod tests {
         m.forward(&inp).unwrap()
     }
 
-    fn diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::test_util::max_abs_diff as diff;
 
     #[test]
     fn expected_shapes_match_what_new_reads() {

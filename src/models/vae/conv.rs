@@ -429,18 +429,7 @@ pub(crate) fn upsample2x_frames(x: &Tensor, src_frames: &[u32]) -> candle_core::
 mod tests {
     use super::*;
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::test_util::max_abs_diff as max_diff;
 
     /// Reference: sum over temporal taps of candle's conv2d (the non-CPU path of the VAE).
     fn reference(x: &Tensor, w: &Tensor, bias: &Tensor, stride: usize, pad: usize) -> Tensor {

@@ -1,0 +1,40 @@
+//! Helpers shared by the unit tests (compiled only for `cargo test`).
+
+use crate::models::transformer::{RopeGrid, TransformerConfig};
+use candle_core::{DType, Tensor};
+
+/// max |a - b| over all elements, both taken to f32 first.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let f = |t: &Tensor| t.to_dtype(DType::F32);
+    (|| {
+        (f(a)? - f(b)?)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()
+    })()
+    .unwrap()
+}
+
+/// The tiny DiT of the unit tests: 2 heads x 16, 2 layers, 8x8x9 latents, 5 text tokens and
+/// `actions` action tokens, integer RoPE grid.
+pub fn tiny_transformer(actions: usize) -> TransformerConfig {
+    TransformerConfig {
+        num_attention_heads: 2,
+        attention_head_dim: 16,
+        in_channels: 8,
+        out_channels: 4,
+        time_embed_dim: 16,
+        text_embed_dim: 12,
+        num_layers: 2,
+        sample_width: 8,
+        sample_height: 8,
+        sample_frames: 9,
+        max_text_seq_length: 5,
+        use_rotary_positional_embeddings: true,
+        use_learned_positional_embeddings: true,
+        num_action_tokens: actions,
+        rope_grid: RopeGrid::Integer,
+        ..Default::default()
+    }
+}
