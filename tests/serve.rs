@@ -8,7 +8,7 @@ mod common;
 use common::{stderr, stdout, videovla};
 use futures_util::{SinkExt, StreamExt};
 use rmpv::Value;
-use std::io::{BufRead, Read, Write};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -67,16 +67,7 @@ fn start() -> Server {
         .stderr(Stdio::null())
         .spawn()
         .expect("start videovla serve");
-    let out = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(out).read_line(&mut line);
-        let _ = tx.send(line);
-    });
-    let line = rx
-        .recv_timeout(WAIT)
-        .expect("serve printed its address in time");
+    let line = common::first_stdout_line(&mut child, WAIT);
     let addr = line
         .split_whitespace()
         .nth(4)

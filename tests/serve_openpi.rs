@@ -8,7 +8,7 @@
 //! creates target/ci-venv and exports it). Without it the tests say so and pass, except under
 //! `CI`, where they fail.
 
-use std::io::BufRead;
+mod common;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -59,16 +59,7 @@ fn start(extra: &[&str]) -> Server {
         .stderr(Stdio::null())
         .spawn()
         .expect("start videovla serve");
-    let out = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(out).read_line(&mut line);
-        let _ = tx.send(line);
-    });
-    let line = rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("serve printed its address");
+    let line = common::first_stdout_line(&mut child, Duration::from_secs(60));
     let port = line
         .split_whitespace()
         .nth(4)

@@ -112,3 +112,17 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
         );
     }
 }
+
+/// The first line a spawned child prints on stdout (a server's address), waiting at most `wait`.
+pub fn first_stdout_line(child: &mut std::process::Child, wait: std::time::Duration) -> String {
+    use std::io::BufRead;
+    let out = child.stdout.take().expect("child stdout is piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = std::io::BufReader::new(out).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    rx.recv_timeout(wait)
+        .expect("the child printed its first line in time")
+}
