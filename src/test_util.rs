@@ -16,6 +16,12 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     .unwrap()
 }
 
+/// ||a - b|| / ||b|| (L2 over all elements, sums in f32).
+pub fn rel_l2(a: &Tensor, b: &Tensor) -> f32 {
+    let sq = |t: &Tensor| t.sqr()?.sum_all()?.to_scalar::<f32>();
+    (|| Ok::<_, candle_core::Error>((sq(&(a - b)?)? / sq(b)?).sqrt()))().unwrap()
+}
+
 /// The tiny DiT of the unit tests: 2 heads x 16, 2 layers, 8x8x9 latents, 5 text tokens and
 /// `actions` action tokens, integer RoPE grid.
 pub fn tiny_transformer(actions: usize) -> TransformerConfig {

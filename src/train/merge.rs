@@ -314,24 +314,7 @@ mod tests {
         (o.video, o.action.unwrap())
     }
 
-    fn rel(a: &Tensor, b: &Tensor) -> f64 {
-        let d = (a - b)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap() as f64;
-        let n = b
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap() as f64;
-        (d / n).sqrt()
-    }
+    use crate::test_util::rel_l2 as rel;
 
     #[test]
     fn merged_model_equals_lora_model_and_differs_from_base() {

@@ -411,24 +411,7 @@ mod tests {
             .unwrap()
     }
 
-    fn rel_l2(a: &Tensor, b: &Tensor) -> f32 {
-        let num = (a - b)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let den = b
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        (num / den).sqrt()
-    }
+    use crate::test_util::rel_l2;
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
         let d = crate::test_util::max_abs_diff(a, b);
