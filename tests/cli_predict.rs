@@ -1,5 +1,5 @@
 //! `videovla predict` / `imagine` end to end on the committed tiny checkpoint bundle
-//! (`assets/tiny-videovla`, built by `scripts/make_tiny_bundle.sh`), and their handling of bad
+//! (`assets/tiny-videovla`, built by `scripts/fixtures/make_tiny_bundle.sh`), and their handling of bad
 //! input.
 
 mod common;

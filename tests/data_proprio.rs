@@ -214,7 +214,7 @@ fn lerobot_stats_match_numpy_without_decoding_video() {
                 sha256(&src.join(rel)),
                 sha.as_str().unwrap(),
                 "{key}/{rel} changed since lerobot_stats was generated: regenerate it \
-                 (scripts/gen_fixtures.py --only lerobot_stats)"
+                 (scripts/fixtures/gen_fixtures.py --only lerobot_stats)"
             );
         }
         let root = tmp.path().join(key.replace('/', "_"));

@@ -1,5 +1,5 @@
 //! The committed Meta-World demo dataset (`assets/demo-data`, written by TFDS through
-//! `scripts/metaworld_demos.py`) opens through the built-in registry, its splits hold the
+//! `examples/metaworld/metaworld_demos.py`) opens through the built-in registry, its splits hold the
 //! episodes the recording summary lists, and its 7-D actions follow the documented mapping of
 //! the executed Meta-World action (`action_metaworld`: xyz clipped to [-1, 1], rotations 0,
 //! gripper = (1 - effort) / 2).

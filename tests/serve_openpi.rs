@@ -1,10 +1,10 @@
 //! `videovla serve` driven by real Python clients: the unmodified `openpi-client` from PyPI
-//! (scripts/openpi_client_check.py: metadata, float32 [K, 7] chunks, 200 requests from 4
+//! (scripts/serve/openpi_client_check.py: metadata, float32 [K, 7] chunks, 200 requests from 4
 //! concurrent clients, 20 malformed messages incl. bad msgpack, wrong dtypes, missing keys and a
-//! 50 MB frame, then still serving) and the SimplerEnv adaptor (scripts/test_simpler_policy.py,
+//! 50 MB frame, then still serving) and the SimplerEnv adaptor (examples/simpler/simpler_policy_check.py,
 //! websocket and HTTP, against `--robot google_robot`).
 //!
-//! Needs `VIDEOVLA_TEST_PYTHON`: a python with scripts/requirements-serve.txt installed (.ci/run
+//! Needs `VIDEOVLA_TEST_PYTHON`: a python with scripts/serve/requirements.txt installed (.ci/run
 //! creates target/ci-venv and exports it). Without it the tests say so and pass, except under
 //! `CI`, where they fail.
 
@@ -21,7 +21,7 @@ fn python() -> Option<PathBuf> {
         _ => {
             assert!(
                 std::env::var_os("CI").is_none(),
-                "VIDEOVLA_TEST_PYTHON (a python with scripts/requirements-serve.txt) is required under CI; .ci/run sets it"
+                "VIDEOVLA_TEST_PYTHON (a python with scripts/serve/requirements.txt) is required under CI; .ci/run sets it"
             );
             eprintln!("VIDEOVLA_TEST_PYTHON not set: skipping the openpi-client / SimplerEnv adaptor checks");
             None
@@ -71,7 +71,7 @@ fn start(extra: &[&str]) -> Server {
 
 fn run_script(py: &Path, script: &str, port: u16) -> serde_json::Value {
     let out = Command::new(py)
-        .arg(root().join("scripts").join(script))
+        .arg(root().join(script))
         .args(["--port", &port.to_string()])
         .output()
         .expect("run the python check");
@@ -91,7 +91,7 @@ fn run_script(py: &Path, script: &str, port: u16) -> serde_json::Value {
 fn real_openpi_client_load_and_malformed() {
     let Some(py) = python() else { return };
     let server = start(&[]);
-    let v = run_script(&py, "openpi_client_check.py", server.port);
+    let v = run_script(&py, "scripts/serve/openpi_client_check.py", server.port);
     assert_eq!(v["requests"], 200);
     assert_eq!(v["clients"], 4);
     assert_eq!(v["malformed"], 20);
@@ -113,7 +113,7 @@ fn real_openpi_client_load_and_malformed() {
 fn simpler_policy_against_live_server() {
     let Some(py) = python() else { return };
     let server = start(&["--robot", "google_robot", "--seed", "1"]);
-    let v = run_script(&py, "test_simpler_policy.py", server.port);
+    let v = run_script(&py, "examples/simpler/simpler_policy_check.py", server.port);
     assert_eq!(v["failures"].as_array().map(Vec::len), Some(0), "{v}");
     drop(server);
 }

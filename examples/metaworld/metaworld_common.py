@@ -1,8 +1,8 @@
-"""Shared Meta-World setup for scripts/metaworld_demos.py (recording) and scripts/metaworld_eval.py
+"""Shared Meta-World setup for examples/metaworld/metaworld_demos.py (recording) and examples/metaworld/metaworld_eval.py
 (closed-loop evaluation): the tasks and their scripted experts, the instruction templates, the
 camera and resolution, the offscreen renderer settings, and the 4-D <-> 7-D action mapping.
 
-Runs in the Meta-World venv (scripts/requirements-metaworld.txt); imports neither TensorFlow nor
+Runs in the Meta-World venv (examples/metaworld/requirements.txt); imports neither TensorFlow nor
 anything of the Rust project.
 
 Action convention (videovla / OpenVLA 7-D, translation first):

@@ -2,21 +2,21 @@
 
 Two stages, one per venv (Meta-World's numpy pin and TensorFlow's differ):
 
-  record  (Meta-World venv, scripts/requirements-metaworld.txt): runs Meta-World's own scripted
+  record  (Meta-World venv, examples/metaworld/requirements.txt): runs Meta-World's own scripted
           policy on seeded MT1 placements of each task, renders the fixed camera offscreen
           (MuJoCo EGL/OSMesa on CPU, shadows and reflections off), stores JPEG frames + a
           per-episode .npz under --raw, and prints the expert's success rate per task.
-  write   (data venv, scripts/requirements-data.txt): a TFDS GeneratorBasedBuilder
+  write   (data venv, scripts/fixtures/requirements-data.txt): a TFDS GeneratorBasedBuilder
           `metaworld_demo` 1.0.0 turns --raw into `--out/metaworld_demo/1.0.0/` (dataset_info.json,
           features.json, `metaworld_demo-{train,val}.tfrecord-*`), the JPEG bytes kept verbatim.
   all     record, then write with --data-python.
 
-    /work/venv/metaworld/bin/python scripts/metaworld_demos.py all --raw /tmp/mw-raw \
-        --out assets/demo-data --data-python /work/venv/data/bin/python
+    venv/metaworld/bin/python examples/metaworld/metaworld_demos.py all --raw /tmp/mw-raw \
+        --out assets/demo-data --data-python venv/data/bin/python
 
 Only successful expert episodes enter the dataset (failures are counted in the success rate and
 dropped). Per task, the first --train-episodes successes go to split `train` and the next
---val-episodes to split `val` (held out). Action convention: see scripts/metaworld_common.py.
+--val-episodes to split `val` (held out). Action convention: see examples/metaworld/metaworld_common.py.
 """
 
 from __future__ import annotations
@@ -153,7 +153,7 @@ def _builder(tfds, raw: pathlib.Path, summary: dict):
     class MetaworldDemo(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         name = DATASET_NAME
         VERSION = tfds.core.Version(DATASET_VERSION)
-        RELEASE_NOTES = {DATASET_VERSION: "Scripted-expert Meta-World v3 demos (scripts/metaworld_demos.py)."}
+        RELEASE_NOTES = {DATASET_VERSION: "Scripted-expert Meta-World v3 demos (examples/metaworld/metaworld_demos.py)."}
 
         def _info(self):
             steps = f.Dataset({
@@ -285,7 +285,7 @@ def parse():
     p = sub.add_parser("all", help="record, then write with --data-python")
     rec_opts(p)
     write_opts(p)
-    p.add_argument("--data-python", default="/work/venv/data/bin/python", help="python of the TFDS venv")
+    p.add_argument("--data-python", default="venv/data/bin/python", help="python of the TFDS venv")
     return ap.parse_args()
 
 

@@ -1,13 +1,13 @@
 """Closed-loop Meta-World evaluation of a `videovla serve` policy (or of the scripted expert).
 
-Same tasks, camera, resolution, control rate and instructions as scripts/metaworld_demos.py
-(shared through scripts/metaworld_common.py); placements come from Meta-World's MT1 task list with
+Same tasks, camera, resolution, control rate and instructions as examples/metaworld/metaworld_demos.py
+(shared through examples/metaworld/metaworld_common.py); placements come from Meta-World's MT1 task list with
 seed EVAL_SEED (1000), not the demo seed, so no evaluated episode starts like a training one.
 
     videovla serve --checkpoint RUN_DIR/step-N --unnorm-key metaworld_demo --port 8765 &
-    /work/venv/metaworld/bin/python scripts/metaworld_eval.py --port 8765 --episodes 10 --out eval/
+    venv/metaworld/bin/python examples/metaworld/metaworld_eval.py --port 8765 --episodes 10 --out eval/
 
-    /work/venv/metaworld/bin/python scripts/metaworld_eval.py --policy expert --out eval-expert/
+    venv/metaworld/bin/python examples/metaworld/metaworld_eval.py --policy expert --out eval-expert/
 
 Loop per episode: render the camera frame, send it with the task instruction (openpi websocket via
 the unmodified openpi-client, or `--protocol http` for POST /act), receive the unnormalised K x 7

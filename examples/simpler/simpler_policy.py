@@ -2,7 +2,7 @@
 """A SimplerEnv policy that asks a running `videovla serve` for actions.
 
     videovla serve --checkpoint CKPT --unnorm-key fractal20220817_data --robot google_robot --port 8000
-    python scripts/simpler_policy.py --suite google_vm --port 8000 --episodes 10 --out rollouts/
+    python examples/simpler/simpler_policy.py --suite google_vm --port 8000 --episodes 10 --out rollouts/
 
 `VideoVLAInference` has the interface SimplerEnv's evaluator expects (`reset(task_description)`,
 `step(image, task_description) -> (raw_action, action)`, `visualize_epoch(...)`), like

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""Checks scripts/simpler_policy.py against a live `videovla serve --robot google_robot` (chunk
+"""Checks examples/simpler/simpler_policy.py against a live `videovla serve --robot google_robot` (chunk
 mode) on fixed frames, over the openpi websocket and over POST /act (run by tests/serve_openpi.rs):
 
     videovla serve --checkpoint assets/tiny-videovla --unnorm-key fractal20220817_data --robot google_robot --port 8765 &
-    python scripts/test_simpler_policy.py --port 8765
+    python examples/simpler/simpler_policy_check.py --port 8765
 
 Prints one JSON line; exit status 0 when every check holds.
 """
@@ -38,7 +38,7 @@ def euler2rotvec(r, p, y):
 
 
 def frames():
-    base = np.asarray(Image.open(ROOT.parent / "assets" / "observation.png").convert("RGB"), dtype=np.uint8)
+    base = np.asarray(Image.open(ROOT.parents[1] / "assets" / "observation.png").convert("RGB"), dtype=np.uint8)
     out = [base]
     for k in range(1, 7):
         out.append(np.roll(base, 3 * k, axis=1))

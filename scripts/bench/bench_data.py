@@ -2,7 +2,7 @@
 """Reference data pipeline timing for `videovla bench data`: the same windows built in Python with
 TFDS (episode read + decode_jpeg) and the released code's torchvision resize, on the same threads.
 
-    /work/venv/data/bin/python scripts/bench_data.py --data tests/fixtures/rlds/fractal20220817_data/0.1.0 \
+    venv/data/bin/python scripts/bench/bench_data.py --data tests/fixtures/rlds/fractal20220817_data/0.1.0 \
         --image-key image --visits 16 --threads 2
 
 One window per episode visit from a seeded start step, 49 frames (stride 1, clamped at the end),
@@ -39,7 +39,8 @@ def main():
     torch.set_num_threads(a.threads)
     import sys
 
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__)))
+    # The fixture package `fixtures` lives in scripts/, one level up.
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from fixtures.rlds import _resize_for_rectangle_crop
 
     b = tfds.builder_from_directory(a.data)

@@ -2,18 +2,18 @@
 """PyTorch side of `videovla bench`, and a driver that alternates both implementations.
 
     # a random mid-size CogVideoX VAE in the real diffusers layout (both sides load it)
-    python scripts/bench_torch.py make-model --out /tmp/vae-mid
+    python scripts/bench/bench_torch.py make-model --out /tmp/vae-mid
     # one PyTorch case (same flags as `videovla bench vae`); prints one JSON line per case
-    python scripts/bench_torch.py vae --model /tmp/vae-mid --latents 4 --size 32 --threads 2
+    python scripts/bench/bench_torch.py vae --model /tmp/vae-mid --latents 4 --size 32 --threads 2
     # alternate candle and torch, one fresh process per (round, impl, case); ratio of medians
-    python scripts/bench_torch.py compare --model /tmp/vae-mid --videovla target/release/videovla \
+    python scripts/bench/bench_torch.py compare --model /tmp/vae-mid --videovla target/release/videovla \
         --latents 4,13 --size 32 --threads 2 --rounds 3
 
     # one DiT training step (released engine: VideoDiffusionLoss_withact forward + backward +
     # torch.optim.AdamW) at a videovla config's sizes, and the alternating comparison with
     # `videovla bench train`
-    python scripts/bench_torch.py train --config configs/bench-medium.json --release-src PATH/TO/VideoVLA
-    python scripts/bench_torch.py compare-train --config configs/bench-medium.json \
+    python scripts/bench/bench_torch.py train --config configs/bench-medium.json --release-src PATH/TO/VideoVLA
+    python scripts/bench/bench_torch.py compare-train --config configs/bench-medium.json \
         --release-src PATH/TO/VideoVLA --videovla target/release/videovla --threads 2 --rounds 3
 
 Peak RSS is the process's VmHWM (reset right before the case), so it includes the model and,
@@ -158,6 +158,7 @@ def bench_train(args) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # the `fixtures` package
     from bench_torch_predict import load_config, release_engine
     from fixtures import release_harness as h
     from fixtures.train_step import _stub_missing

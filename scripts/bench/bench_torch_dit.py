@@ -1,7 +1,7 @@
 """DiT forward timing of diffusers CogVideoXTransformer3DModel (mid-size I2V config), 2 threads.
 
-  python scripts/bench_torch_dit.py DIR make   # writes DIR/model (random weights) + DIR/in.safetensors
-  python scripts/bench_torch_dit.py DIR run    # median of 3 forwards (after 1 warm-up)
+  python scripts/bench/bench_torch_dit.py DIR make   # writes DIR/model (random weights) + DIR/in.safetensors
+  python scripts/bench/bench_torch_dit.py DIR run    # median of 3 forwards (after 1 warm-up)
 The Rust side: VIDEOVLA_BENCH_DIT=DIR cargo test --release --test transformer_parity -- --ignored bench_dit --nocapture
 """
 import sys, time, torch, pathlib

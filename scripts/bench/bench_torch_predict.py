@@ -4,16 +4,16 @@ sampler -> optional VAE decode) on random weights, and a driver that alternates 
 
     # random weights for a config, in the real layouts (both sides load the same files):
     # released SAT DiT (dit_sat.pt, converted to our layout by `videovla convert`), transformers
-    # T5 (text_encoder/), diffusers VAE (vae/, the mid-size VAE of scripts/bench_torch.py),
+    # T5 (text_encoder/), diffusers VAE (vae/, the mid-size VAE of scripts/bench/bench_torch.py),
     # the tiny sentencepiece tokenizer of the fixtures.
-    python scripts/bench_torch_predict.py make-bundle --config configs/bench-medium.json \
-        --release-src /work/ext/VideoVLA --out target/bench-medium
+    python scripts/bench/bench_torch_predict.py make-bundle --config configs/bench-medium.json \
+        --release-src PATH/TO/VideoVLA --out target/bench-medium
     # R control steps on the PyTorch side (prints one JSON line, like `videovla bench predict --json`)
-    python scripts/bench_torch_predict.py predict --bundle target/bench-medium \
-        --release-src /work/ext/VideoVLA --threads 2 --repeats 3
+    python scripts/bench/bench_torch_predict.py predict --bundle target/bench-medium \
+        --release-src PATH/TO/VideoVLA --threads 2 --repeats 3
     # alternate videovla and torch (fresh process each), ratio of medians, markdown table
-    python scripts/bench_torch_predict.py compare --bundle target/bench-medium \
-        --release-src /work/ext/VideoVLA --threads 2 --rounds 3 --repeats 2
+    python scripts/bench/bench_torch_predict.py compare --bundle target/bench-medium \
+        --release-src PATH/TO/VideoVLA --threads 2 --rounds 3 --repeats 2
 
 The PyTorch pipeline mirrors `src/pipeline/mod.rs` (and scripts/fixtures/pipeline.py, which
 proves the two equal on the tiny config): transformers `T5EncoderModel`, the released
@@ -34,8 +34,10 @@ import sys
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
-REPO = HERE.parent
+REPO = HERE.parents[1]
+# bench_torch (this directory) and the fixture package `fixtures` (scripts/).
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
 
 INSTRUCTION = "pick up the coke can from the drawer"
 OBSERVATION = REPO / "assets" / "observation.png"

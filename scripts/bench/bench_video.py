@@ -3,9 +3,9 @@
 (what LeRobot's pyav/torchcodec decoders run: FFmpeg's libdav1d / h264 + swscale rgb24).
 
     # LeRobot-encoded test videos from the real RT-1 frames (lerobot's own encode_video_frames)
-    /work/venv/data/bin/python scripts/bench_video.py make --out target/bench-video --frames 200
+    venv/data/bin/python scripts/bench/bench_video.py make --out target/bench-video --frames 200
     # alternate `videovla bench video` and PyAV, same file, same thread budget
-    /work/venv/data/bin/python scripts/bench_video.py compare --videovla target/release/videovla \
+    venv/data/bin/python scripts/bench/bench_video.py compare --videovla target/release/videovla \
         --file target/bench-video/av1.mp4 --threads 2 --rounds 3
 
 Prints one JSON line per run and a summary line with the ratio of medians (PyAV s / videovla s).
@@ -19,7 +19,8 @@ import sys
 import tempfile
 import time
 
-SAMPLES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "oxe-samples"
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # the `fixtures` package
+from fixtures.samples import SAMPLES  # noqa: E402  ($OXE_SAMPLES)
 
 
 def make(a):

@@ -2,7 +2,7 @@
 """Checks a running `videovla serve` with the unmodified openpi-client package (loopback only).
 
     videovla serve --checkpoint assets/tiny-videovla --unnorm-key fractal20220817_data --port 8765 &
-    /work/venv/serve/bin/python scripts/openpi_client_check.py --port 8765
+    venv/serve/bin/python scripts/serve/openpi_client_check.py --port 8765
 
 Sends --requests observations from --clients concurrent WebsocketClientPolicy clients, then the
 malformed messages listed in MALFORMED on raw connections (each must get an error text frame and
@@ -22,7 +22,7 @@ from openpi_client import msgpack_numpy
 from openpi_client import websocket_client_policy
 from PIL import Image
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def observation(img, seed=None):

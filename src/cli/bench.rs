@@ -1,5 +1,5 @@
 //! `videovla bench <what>`: timings and peak memory of one component, printed as one JSON line
-//! per case so `scripts/bench_torch.py compare` can alternate them with the PyTorch reference.
+//! per case so `scripts/bench/bench_torch.py compare` can alternate them with the PyTorch reference.
 
 use super::GlobalOpts;
 use anyhow::{Context, Result};
@@ -30,7 +30,7 @@ pub enum BenchCmd {
 
 #[derive(Args, Debug)]
 pub struct VaeBenchArgs {
-    /// diffusers `vae/` directory (`scripts/bench_torch.py make-model` writes the mid-size one).
+    /// diffusers `vae/` directory (`scripts/bench/bench_torch.py make-model` writes the mid-size one).
     #[arg(long)]
     pub model: PathBuf,
     /// Latent frame counts to decode, one case each.

@@ -1,6 +1,6 @@
 //! `videovla bench predict`: median time of one control step (T5 -> VAE encode -> DiT sampling ->
 //! optional VAE decode) and of each stage, plus peak RSS, on random weights written by
-//! `scripts/bench_torch_predict.py make-bundle` (the PyTorch side loads the very same files).
+//! `scripts/bench/bench_torch_predict.py make-bundle` (the PyTorch side loads the very same files).
 //!
 //! All models stay resident across control steps (loading is reported as `load_s`), so a step
 //! is what a deployed policy pays per observation; the stages are the ones `videovla predict`
@@ -28,7 +28,7 @@ pub struct PredictBenchArgs {
     /// Config (preset or JSON file) that defines the benchmarked model sizes and sampler.
     #[arg(long, default_value = "configs/bench-medium.json")]
     pub config: String,
-    /// Random-weight bundle for that config (`scripts/bench_torch_predict.py make-bundle`).
+    /// Random-weight bundle for that config (`scripts/bench/bench_torch_predict.py make-bundle`).
     #[arg(long, default_value = "target/bench-medium")]
     pub bundle: PathBuf,
     /// Observation image.
@@ -99,8 +99,8 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
     if !a.bundle.join(pipeline::bundle::CONFIG_FILE).is_file() {
         anyhow::bail!(
             "no benchmark bundle at {} (random weights for {}): create it with\n  \
-             /work/venv/ref/bin/python scripts/bench_torch_predict.py make-bundle --config {} \
-             --release-src /work/ext/VideoVLA --out {}",
+             python scripts/bench/bench_torch_predict.py make-bundle --config {} \
+             --release-src PATH/TO/VideoVLA --out {}",
             a.bundle.display(),
             a.config,
             a.config,

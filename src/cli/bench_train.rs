@@ -1,9 +1,9 @@
 //! `videovla bench train`: samples/s and peak RSS of one training step of the DiT — the
 //! released objective's noising (`TrainingObjective`), forward, loss, backward and an AdamW step
 //! over every parameter — at a config's sizes (default `configs/bench-medium.json`), with random
-//! weights. `scripts/bench_torch.py train` times the same step of the released engine
+//! weights. `scripts/bench/bench_torch.py train` times the same step of the released engine
 //! (`SATVideoDiffusionEngine_withact.forward` + `loss.backward()` + `torch.optim.AdamW`), and
-//! `scripts/bench_torch.py compare-train` alternates the two.
+//! `scripts/bench/bench_torch.py compare-train` alternates the two.
 
 use super::bench::{cpu_seconds, median, proc_status_mib};
 use super::GlobalOpts;

@@ -1,6 +1,6 @@
 //! `videovla bench video --file F.mp4`: decoded frames per second of a whole MP4 video track
 //! (demux + H.264/AV1 decode + YUV→RGB), the work a LeRobot video feature costs the loader.
-//! One JSON line; `scripts/bench_video.py compare` alternates it with PyAV (LeRobot's decoder).
+//! One JSON line; `scripts/bench/bench_video.py compare` alternates it with PyAV (LeRobot's decoder).
 
 use super::bench::{cpu_seconds, median};
 use super::GlobalOpts;
@@ -12,7 +12,7 @@ use videovla::video::decode::{sniff_codec, VideoTrack};
 
 #[derive(Args, Debug)]
 pub struct VideoBenchArgs {
-    /// MP4 file with an H.264 or AV1 video track (`scripts/bench_video.py make` writes LeRobot-like ones).
+    /// MP4 file with an H.264 or AV1 video track (`scripts/bench/bench_video.py make` writes LeRobot-like ones).
     #[arg(long)]
     pub file: PathBuf,
     /// Timed full decodes (after one untimed warm-up).
