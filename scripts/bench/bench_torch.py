@@ -2,11 +2,11 @@
 """PyTorch side of `videovla bench`, and a driver that alternates both implementations.
 
     # a random mid-size CogVideoX VAE in the real diffusers layout (both sides load it)
-    python scripts/bench/bench_torch.py make-model --out /tmp/vae-mid
+    python scripts/bench/bench_torch.py make-model --out target/vae-mid
     # one PyTorch case (same flags as `videovla bench vae`); prints one JSON line per case
-    python scripts/bench/bench_torch.py vae --model /tmp/vae-mid --latents 4 --size 32 --threads 2
+    python scripts/bench/bench_torch.py vae --model target/vae-mid --latents 4 --size 32 --threads 2
     # alternate candle and torch, one fresh process per (round, impl, case); ratio of medians
-    python scripts/bench/bench_torch.py compare --model /tmp/vae-mid --videovla target/release/videovla \
+    python scripts/bench/bench_torch.py compare --model target/vae-mid --videovla target/release/videovla \
         --latents 4,13 --size 32 --threads 2 --rounds 3
 
     # one DiT training step (released engine: VideoDiffusionLoss_withact forward + backward +
