@@ -1,7 +1,7 @@
 """Unit tests of the Meta-World <-> videovla action mapping and task table (numpy only: no MuJoCo,
-no Meta-World import, so any python with numpy runs them; not part of the Rust suite).
+no Meta-World import, so any python with numpy runs them). .ci/run runs them with pytest:
 
-    venv/metaworld/bin/python -m unittest examples/metaworld/test_metaworld_common.py
+    python -m pytest -q examples/metaworld           # or: python -m unittest examples/metaworld/test_metaworld_common.py
 """
 
 import pathlib
