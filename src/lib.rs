@@ -1,9 +1,13 @@
 //! videovla: VideoVLA (a robot policy built from the CogVideoX-5B video diffusion transformer
 //! extended with action tokens) on candle.
 //!
-//! The library holds models, diffusion, data and training code; it never touches clap, the CLI
-//! or the network. The `videovla` binary (`src/main.rs`, `src/cli/`) is the user-facing edge.
+//! The library holds models, diffusion, data, training, serving and shared infrastructure
+//! ([`util`]); it never touches clap. Only [`bundle::hub`] reaches the network: it downloads
+//! Hugging Face hub sources missing from the local cache (cargo feature `hub`, default on; off
+//! with `HF_HUB_OFFLINE=1`). The `videovla` binary (`src/main.rs`, `src/cli/`) is the
+//! user-facing edge.
 
+pub mod bundle;
 pub mod checkpoint;
 pub mod config;
 pub mod data;

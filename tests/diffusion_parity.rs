@@ -595,7 +595,7 @@ fn schedule_cli_prints_the_reference_tables() {
 }
 
 // ------------------------------------------------------------------------------------------
-// End to end: the Rust DiT (issue 8) driven by the DDIM sampler vs the diffusers loop
+// End to end: the Rust DiT driven by the DDIM sampler vs the diffusers loop
 // ------------------------------------------------------------------------------------------
 
 /// The tiny diffusers transformer + the fixture's tanh action head, conditioned like the loop

@@ -1,4 +1,4 @@
-//! Gradient parity of one training step (issue 6), as llm.c checks its training step: the tiny
+//! Gradient parity of one training step, as llm.c checks its training step: the tiny
 //! DiT built through a candle `VarMap` from the released engine's weights, the loss of
 //! `TrainingObjective` with the recorded noise (text keep-mask, timesteps, video and action noise
 //! injected through `NoiseSource::injected`), `backward()`, and every parameter's gradient
@@ -21,7 +21,7 @@ use videovla::models::transformer::{
     expected_shapes, DitInputs, LoraConfig, Transformer, TransformerConfig,
 };
 
-/// The issue's bar for loss and gradients.
+/// The parity bar for loss and gradients.
 const TOL: f64 = 1e-4;
 
 fn get<'a>(t: &'a HashMap<String, Tensor>, k: &str) -> &'a Tensor {

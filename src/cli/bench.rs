@@ -1,12 +1,14 @@
 //! `videovla bench <what>`: timings and peak memory of one component, printed as one JSON line
 //! per case so `scripts/bench_torch.py compare` can alternate them with the PyTorch reference.
 
+use super::measure::median;
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::time::Instant;
 use videovla::models::vae::{gaussian_noise, AutoencoderKLCogVideoX};
+use videovla::util::proc::{cpu_seconds, mib, peak_rss_bytes, reset_peak_rss, rss_bytes};
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
@@ -63,50 +65,6 @@ pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
     }
 }
 
-/// A field of /proc/self/status in MiB (Linux; None elsewhere). Shared by every bench.
-pub(crate) fn proc_status_mib(field: &str) -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with(field))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
-}
-
-/// User + system CPU seconds of this process so far (Linux; clock ticks at the usual 100 Hz).
-pub(crate) fn cpu_seconds() -> f64 {
-    const TICKS_PER_S: f64 = 100.0;
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
-        return f64::NAN;
-    };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = s.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let tick = |i: usize| {
-        f.get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(f64::NAN)
-    };
-    (tick(11) + tick(12)) / TICKS_PER_S
-}
-
-/// Resets the peak-RSS counter (VmHWM) so each case reports its own peak (Linux >= 4.0).
-fn reset_peak_rss() {
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
-}
-
-/// Median (NaN for no values).
-pub(crate) fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
 fn run_vae(g: &GlobalOpts, a: VaeBenchArgs) -> Result<()> {
     if let Some(n) = a.threads {
         // Read by rayon's global pool and candle's gemm on first use; nothing has run yet.
@@ -123,7 +81,7 @@ fn run_vae(g: &GlobalOpts, a: VaeBenchArgs) -> Result<()> {
         let shape = [1, vae.cfg.latent_channels, t, a.size, a.size];
         let z = gaussian_noise(&shape, a.seed)?;
         reset_peak_rss();
-        let rss_before = proc_status_mib("VmRSS:").unwrap_or(f64::NAN);
+        let rss_before = mib(rss_bytes());
         for _ in 0..a.warmup {
             vae.decode(&z)?;
         }
@@ -140,7 +98,7 @@ fn run_vae(g: &GlobalOpts, a: VaeBenchArgs) -> Result<()> {
             cpu.push(cpu_seconds() - c0);
             out_shape = y.dims().to_vec();
         }
-        let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
+        let peak = mib(peak_rss_bytes());
         let med = median(&times);
         tracing::info!(
             "vae decode {t} latents {0}x{0}: median {med:.2} s, peak RSS {peak:.0} MiB",

@@ -3,15 +3,15 @@
 //! cover resize + crop, normalisation) on the bounded worker pool. One JSON line per run.
 
 use super::GlobalOpts;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 use videovla::data::loader::{Loader, LoaderConfig, MixtureEntry};
+use videovla::data::open::open_dataset;
 use videovla::data::registry::Registry;
 use videovla::data::rlds::ReadOptions;
-use videovla::data::source::OpenedDataset;
 use videovla::data::stats::NormStats;
 use videovla::data::window::WindowSpec;
 
@@ -62,18 +62,12 @@ pub struct DataBenchArgs {
 }
 
 pub fn run_data(_g: &GlobalOpts, a: DataBenchArgs) -> Result<()> {
-    let registry = match &a.registry {
-        Some(p) => Registry::with_file(p)?,
-        None => Registry::builtin(),
-    };
+    let registry = Registry::load(a.registry.as_deref())?;
     let opts = ReadOptions {
         verify_crc: !a.no_verify_crc,
         ..Default::default()
     };
-    let ds = Arc::new(
-        OpenedDataset::open(&a.data, &a.dataset, &registry, opts)
-            .with_context(|| format!("opening {}", a.data.display()))?,
-    );
+    let ds = Arc::new(open_dataset(&a.data, &a.dataset, &registry, opts)?);
     let stats = match &a.norm_stats {
         Some(p) => videovla::data::stats::read_norm_stats(p)?,
         None => NormStats::new(),

@@ -6,7 +6,7 @@
 //! is what a deployed policy pays per observation; the stages are the ones `videovla predict`
 //! reports (`pipeline::{observations, image_latents, denoise}`).
 
-use super::bench::{cpu_seconds, median, proc_status_mib};
+use super::measure::median;
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::Args;
@@ -15,8 +15,9 @@ use std::time::Instant;
 use videovla::config::Config;
 use videovla::diffusion::SamplerOverrides;
 use videovla::models::t5::{T5Encoder, T5Tokenizer};
-use videovla::models::vae::AutoencoderKLCogVideoX;
+use videovla::models::vae::{from_dit_latents, AutoencoderKLCogVideoX};
 use videovla::pipeline::{self, Bundle, BundleOverrides, PredictOptions, Request};
+use videovla::util::proc::{cpu_seconds, mib, peak_rss_bytes};
 
 /// The instruction every control step encodes (same string on the PyTorch side).
 const INSTRUCTION: &str = "pick up the coke can from the drawer";
@@ -96,11 +97,11 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
     anyhow::ensure!(a.repeats >= 1, "--repeats must be >= 1");
     let rt = g.runtime()?;
     let dev = &rt.device;
-    if !a.bundle.join(pipeline::bundle::CONFIG_FILE).is_file() {
+    if !a.bundle.join(videovla::bundle::CONFIG_FILE).is_file() {
         anyhow::bail!(
             "no benchmark bundle at {} (random weights for {}): create it with\n  \
-             /work/venv/ref/bin/python scripts/bench_torch_predict.py make-bundle --config {} \
-             --release-src /work/ext/VideoVLA --out {}",
+             python scripts/bench_torch_predict.py make-bundle --config {} \
+             --release-src PATH/TO/VideoVLA --out {}",
             a.bundle.display(),
             a.config,
             a.config,
@@ -208,8 +209,7 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
 
         if a.decode {
             let t0 = Instant::now();
-            let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?
-                .to_dtype(vae.dtype())?;
+            let z = from_dit_latents(&out.video, cfg.vae.scaling_factor)?.to_dtype(vae.dtype())?;
             let y = vae.decode(&z)?;
             let _ = y.flatten_all()?.narrow(0, 0, 1)?.to_vec1::<f32>();
             st.vae_decode = secs(t0);
@@ -230,7 +230,7 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
     }
 
     let med = |stage: &str| median(&runs.iter().map(|r| r.get(stage)).collect::<Vec<_>>());
-    let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
+    let peak = mib(peak_rss_bytes());
     if a.json {
         let stages: serde_json::Map<String, serde_json::Value> = STAGES
             .iter()

@@ -5,7 +5,7 @@
 //! (`SATVideoDiffusionEngine_withact.forward` + `loss.backward()` + `torch.optim.AdamW`), and
 //! `scripts/bench_torch.py compare-train` alternates the two.
 
-use super::bench::{cpu_seconds, median, proc_status_mib};
+use super::measure::median;
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use candle_core::{DType, Tensor, Var};
@@ -16,6 +16,7 @@ use videovla::config::Config;
 use videovla::diffusion::{NoiseSource, Prediction, TrainingObjective};
 use videovla::models::transformer::{expected_shapes, DitInputs, Transformer};
 use videovla::train::optim::{AdamW, AdamWParams};
+use videovla::util::proc::{cpu_seconds, mib, peak_rss_bytes, reset_peak_rss, rss_bytes};
 
 /// The paper's optimiser settings (lr 1e-5, weight decay 1e-4; torch's default betas/eps).
 const LR: f64 = 1e-5;
@@ -30,9 +31,8 @@ pub struct TrainBenchArgs {
     /// Config (preset or JSON file) that defines the benchmarked DiT.
     #[arg(long, default_value = "configs/bench-medium.json")]
     pub config: String,
-    /// Override a config field (repeatable), e.g. `--set model.num_layers=4`.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub overrides: super::SetOpts,
     /// Samples per training step.
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
@@ -63,7 +63,8 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
         "--repeats and --batch must be >= 1"
     );
     let rt = g.runtime()?;
-    let cfg = Config::load(&a.config, &a.set).with_context(|| format!("config {}", a.config))?;
+    let cfg = Config::load(&a.config, &a.overrides.set)
+        .with_context(|| format!("config {}", a.config))?;
     let m = &cfg.model;
     anyhow::ensure!(
         m.has_actions(),
@@ -174,8 +175,8 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
         ))
     };
 
-    let _ = std::fs::write("/proc/self/clear_refs", "5"); // reset VmHWM for this case
-    let rss_before = proc_status_mib("VmRSS:").unwrap_or(f64::NAN);
+    reset_peak_rss(); // this case reports its own peak
+    let rss_before = mib(rss_bytes());
     for _ in 0..a.warmup {
         step(&mut src)?;
     }
@@ -192,7 +193,7 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
         times.push(t0.elapsed().as_secs_f64());
         cpu.push(cpu_seconds() - c0);
     }
-    let peak = proc_status_mib("VmHWM:").unwrap_or(f64::NAN);
+    let peak = mib(peak_rss_bytes());
     let med = median(&times);
     let tokens = m.max_text_seq_length + m.num_video_tokens() + m.num_action_tokens;
     if a.json {

@@ -2,12 +2,13 @@
 //! (demux + H.264/AV1 decode + YUV→RGB), the work a LeRobot video feature costs the loader.
 //! One JSON line; `scripts/bench_video.py compare` alternates it with PyAV (LeRobot's decoder).
 
-use super::bench::{cpu_seconds, median};
+use super::measure::median;
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
+use videovla::util::proc::cpu_seconds;
 use videovla::video::decode::{sniff_codec, VideoTrack};
 
 #[derive(Args, Debug)]

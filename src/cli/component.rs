@@ -11,20 +11,6 @@ pub struct ComponentArgs {
     pub cmd: ComponentCmd,
 }
 
-/// Shared `--model DIR --input IN.safetensors --output OUT.safetensors`.
-#[derive(Args, Debug, Clone)]
-pub struct ComponentIo {
-    /// Component directory (config.json + weights) or a checkpoint file.
-    #[arg(long)]
-    pub model: std::path::PathBuf,
-    /// Input tensors (safetensors).
-    #[arg(long)]
-    pub input: std::path::PathBuf,
-    /// Where to write the output tensors (safetensors).
-    #[arg(long)]
-    pub output: std::path::PathBuf,
-}
-
 #[derive(Subcommand, Debug)]
 pub enum ComponentCmd {
     /// diffusers CogVideoXTransformer3DModel: hidden_states, encoder_hidden_states, timestep

@@ -1,7 +1,6 @@
 //! `videovla component t5`: `input_ids` int64 `[B, L]` -> `last_hidden_state [B, L, d_model]`.
 
-use super::component::ComponentIo;
-use super::GlobalOpts;
+use super::{ComponentIo, GlobalOpts};
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
 use std::collections::HashMap;

@@ -10,8 +10,7 @@
 //! optional `robot_ids` [B], optional `rope_cos`/`rope_sin`; outputs `video_pred`
 //! [B,F,C_out,H,W] and `action_pred` [B,K,A] (v-predictions).
 
-use super::component::ComponentIo;
-use super::GlobalOpts;
+use super::{ComponentIo, GlobalOpts};
 use anyhow::{Context, Result};
 use candle_core::Tensor;
 use clap::Args;

@@ -7,8 +7,7 @@
 //! vae-decode: input `z` [B,16,T',h,w] (unscaled: divide diffusion latents by scaling_factor);
 //! output `sample` [B,3,T,8h,8w].
 
-use super::component::ComponentIo;
-use super::GlobalOpts;
+use super::{ComponentIo, GlobalOpts};
 use anyhow::{Context, Result};
 use candle_core::Tensor;
 use clap::Args;

@@ -5,10 +5,10 @@ use super::GlobalOpts;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
+use videovla::bundle::{CONFIG_FILE, NORM_STATS_FILE};
 use videovla::config::Config;
 use videovla::models::transformer::load::{read_state_dict, validate_and_fill};
 use videovla::models::transformer::LoadOptions;
-use videovla::pipeline::bundle::{CONFIG_FILE, NORM_STATS_FILE};
 
 /// Weights file name inside a videovla checkpoint directory.
 const WEIGHTS_FILE: &str = "model.safetensors";
@@ -25,9 +25,8 @@ pub struct ConvertArgs {
     /// Config preset or file describing the model (default: videovla-5b).
     #[arg(long, default_value = "videovla-5b")]
     pub config: String,
-    /// Override a config field (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub overrides: super::SetOpts,
     /// Text encoder source recorded in the new config.json (path relative to the output or hub id).
     #[arg(long)]
     pub text_encoder: Option<String>,
@@ -49,7 +48,7 @@ pub struct ConvertArgs {
 }
 
 pub fn run(_g: &GlobalOpts, a: ConvertArgs) -> Result<()> {
-    let mut cfg = Config::load(&a.config, &a.set)?;
+    let mut cfg = Config::load(&a.config, &a.overrides.set)?;
     if let Some(s) = &a.text_encoder {
         cfg.text.source = Some(s.clone());
     }
@@ -82,17 +81,18 @@ pub fn run(_g: &GlobalOpts, a: ConvertArgs) -> Result<()> {
         .with_context(|| format!("creating {}", a.output.display()))?;
 
     let weights = a.output.join(WEIGHTS_FILE);
-    let tmp = a.output.join(format!(".{WEIGHTS_FILE}.tmp"));
-    candle_core::safetensors::save(&sd.tensors, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &weights)?;
-    videovla::video::write_atomic(
+    videovla::util::fs::write_atomic_with(&weights, |tmp| {
+        Ok(candle_core::safetensors::save(&sd.tensors, tmp)?)
+    })
+    .with_context(|| format!("writing {}", weights.display()))?;
+    videovla::util::fs::write_atomic(
         &a.output.join(CONFIG_FILE),
         format!("{}\n", cfg.to_json_pretty()).as_bytes(),
     )?;
     if let Some(ns) = &a.norm_stats {
-        std::fs::copy(ns, a.output.join(NORM_STATS_FILE))
-            .with_context(|| format!("copying {}", ns.display()))?;
+        // Read and written, not `fs::copy`d: the copy gets this crate's file mode, not the source's.
+        let bytes = std::fs::read(ns).with_context(|| format!("reading {}", ns.display()))?;
+        videovla::util::fs::write_atomic(&a.output.join(NORM_STATS_FILE), &bytes)?;
     }
     let params: usize = sd.tensors.values().map(|t| t.elem_count()).sum();
     println!(

@@ -148,7 +148,7 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
         "seed": a.sample.seed,
     });
     let json_path = a.output.join("actions.json");
-    videovla::video::write_atomic(
+    videovla::util::fs::write_atomic(
         &json_path,
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;

@@ -1,8 +1,7 @@
 //! Argument parsing and dispatch: one file per subcommand, shared option groups flattened in.
 
 use anyhow::Result;
-use clap::{Args, Parser, Subcommand};
-use videovla::device::{parse_dtype, DeviceSpec};
+use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_data;
@@ -18,8 +17,10 @@ mod convert;
 mod encode_text;
 mod imagine;
 mod inspect;
+mod measure;
 mod merge_lora;
 mod motion_similarity;
+mod opts;
 mod policy_opts;
 mod predict;
 mod preprocess;
@@ -28,6 +29,8 @@ mod serve;
 mod stats;
 mod tokenize;
 mod train;
+
+pub use opts::{ComponentIo, ConfigOpts, GlobalOpts, SetOpts};
 
 /// VideoVLA in Rust: a robot policy made from the CogVideoX-5B video diffusion transformer.
 ///
@@ -39,75 +42,15 @@ mod train;
     version,
     about,
     long_about,
-    propagate_version = true
+    propagate_version = true,
+    after_help = "Developer commands (per-component runs, tokenizer, schedules, benchmarks): \
+                  `videovla help-dev`."
 )]
 pub struct Cli {
     #[command(flatten)]
     pub global: GlobalOpts,
     #[command(subcommand)]
     pub command: Command,
-}
-
-/// Options every subcommand accepts.
-#[derive(Args, Debug, Clone)]
-pub struct GlobalOpts {
-    /// Compute device: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, global = true, default_value = "cpu", env = "VIDEOVLA_DEVICE")]
-    pub device: String,
-    /// Weight/compute dtype: f32, bf16 or f16 (default: f32 on CPU, bf16 on CUDA).
-    #[arg(long, global = true)]
-    pub dtype: Option<String>,
-    /// More log output (-v debug, -vv trace). RUST_LOG overrides.
-    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
-    pub verbose: u8,
-    /// Only errors; no progress bars.
-    #[arg(short, long, global = true)]
-    pub quiet: bool,
-}
-
-/// A resolved device and dtype.
-#[allow(dead_code)]
-pub struct Runtime {
-    pub spec: DeviceSpec,
-    pub device: candle_core::Device,
-    pub dtype: candle_core::DType,
-    pub quiet: bool,
-}
-
-impl GlobalOpts {
-    /// Opens the requested device and picks the dtype.
-    #[allow(dead_code)]
-    pub fn runtime(&self) -> Result<Runtime> {
-        let spec: DeviceSpec = self.device.parse()?;
-        let dtype = match &self.dtype {
-            Some(d) => parse_dtype(d)?,
-            None => spec.default_dtype(),
-        };
-        let device = spec.open()?;
-        Ok(Runtime {
-            spec,
-            device,
-            dtype,
-            quiet: self.quiet,
-        })
-    }
-}
-
-/// `--config NAME|PATH` plus `--set key=value` overrides.
-#[derive(Args, Debug, Clone)]
-pub struct ConfigOpts {
-    /// A preset name (tiny, videovla-5b), a JSON file, or a checkpoint directory with config.json.
-    #[arg(long, short = 'c', default_value = "videovla-5b")]
-    pub config: String,
-    /// Override a field, e.g. `--set model.num_layers=4` (repeatable; value parsed as JSON).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-}
-
-impl ConfigOpts {
-    pub fn load(&self) -> Result<videovla::config::Config> {
-        Ok(videovla::config::Config::load(&self.config, &self.set)?)
-    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -117,18 +60,23 @@ pub enum Command {
     /// Print a resolved, validated config (a preset or file plus --set overrides) as JSON.
     Config(config::ConfigArgs),
     /// Run one network (VAE, T5, transformer) on tensors from a safetensors file.
+    #[command(hide = true)]
     Component(component::ComponentArgs),
     /// Time a component (and its peak memory) for comparison with the PyTorch reference.
+    #[command(hide = true)]
     Bench(bench::BenchArgs),
     /// Action statistics of a robot dataset (mean/std/min/max/q01/q99 per dim) for normalisation.
     Stats(stats::StatsArgs),
     /// Encode training windows once with the frozen VAE and T5 into latent shards (resumable).
     Preprocess(preprocess::PreprocessArgs),
     /// T5 token ids of instructions, padded/truncated as the text encoder is fed.
+    #[command(hide = true)]
     Tokenize(tokenize::TokenizeArgs),
     /// Instructions -> T5 embeddings [B, 226, 4096] (safetensors), with an optional cache.
+    #[command(hide = true)]
     EncodeText(encode_text::EncodeTextArgs),
     /// A sampler's per-step table: timesteps, alphas_cumprod, CFG scales, coefficients.
+    #[command(hide = true)]
     Schedule(schedule::ScheduleArgs),
     /// Predict the next action chunk from an observation image and an instruction.
     Predict(predict::PredictArgs),
@@ -145,6 +93,9 @@ pub enum Command {
     /// Imagination-execution motion similarity of two videos (tracked foreground trajectories,
     /// Hungarian matching, mean cosine similarity).
     MotionSimilarity(motion_similarity::MotionSimilarityArgs),
+    /// List the developer commands (component, tokenize, encode-text, schedule, bench).
+    #[command(hide = true)]
+    HelpDev,
 }
 
 /// Logging to stderr: RUST_LOG wins, else -q/-v pick the level.
@@ -182,7 +133,30 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => train::run(&cli.global, a),
         Command::MergeLora(a) => merge_lora::run(&cli.global, a),
         Command::MotionSimilarity(a) => motion_similarity::run(&cli.global, a),
+        Command::HelpDev => {
+            print!("{}", dev_help());
+            Ok(())
+        }
     }
+}
+
+/// The developer commands, which `videovla --help` leaves out (their names, flags and outputs
+/// are contracts of the parity scripts and benchmarks), with their one-line descriptions.
+pub fn dev_help() -> String {
+    use clap::CommandFactory;
+    let cmd = Cli::command();
+    let dev: Vec<&clap::Command> = cmd
+        .get_subcommands()
+        .filter(|c| c.is_hide_set() && c.get_name() != "help-dev")
+        .collect();
+    let width = dev.iter().map(|c| c.get_name().len()).max().unwrap_or(0);
+    let mut out =
+        String::from("Developer commands (not in `videovla --help`; each answers `--help`):\n");
+    for c in dev {
+        let about = c.get_about().map(|a| a.to_string()).unwrap_or_default();
+        out += &format!("  {:width$}  {about}\n", c.get_name());
+    }
+    out
 }
 
 #[cfg(test)]

@@ -19,9 +19,8 @@ pub struct CheckpointOpts {
     /// that are not the 5B release; default there: videovla-5b).
     #[arg(long)]
     pub config: Option<String>,
-    /// Override a config field, e.g. `--set diffusion.num_inference_steps=10` (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub overrides: super::SetOpts,
     /// T5 encoder: local `text_encoder/` directory or hub id `org/name[@rev][:subfolder]`
     /// (overrides the config).
     #[arg(long)]
@@ -45,7 +44,7 @@ impl CheckpointOpts {
     pub fn open(&self) -> Result<Bundle> {
         let o = BundleOverrides {
             config: self.config.clone(),
-            set: self.set.clone(),
+            set: self.overrides.set.clone(),
             text_encoder: self.text_encoder.clone(),
             tokenizer: self.tokenizer.clone(),
             vae: self.vae.clone(),

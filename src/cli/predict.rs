@@ -224,7 +224,7 @@ pub fn predict_options(
 }
 
 pub fn log_peak_rss() {
-    if let Some(b) = videovla::util::peak_rss_bytes() {
+    if let Some(b) = videovla::util::proc::peak_rss_bytes() {
         tracing::info!("peak RSS {}", videovla::util::human_bytes(b));
     }
 }

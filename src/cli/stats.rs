@@ -7,10 +7,11 @@ use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
+use videovla::data::open::open_dataset;
 use videovla::data::proprio::ProprioRows;
 use videovla::data::registry::Registry;
 use videovla::data::rlds::ReadOptions;
-use videovla::data::source::{Frames, OpenedDataset};
+use videovla::data::source::Frames;
 use videovla::data::stats::{
     compute_proprio_stats, compute_stats, read_norm_stats, write_norm_stats, NormStats,
 };
@@ -53,10 +54,7 @@ pub struct StatsArgs {
 }
 
 pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
-    let registry = match &a.registry {
-        Some(p) => Registry::with_file(p)?,
-        None => Registry::builtin(),
-    };
+    let registry = Registry::load(a.registry.as_deref())?;
     let opts = ReadOptions {
         verify_crc: true,
         on_corrupt: if a.skip_corrupt {
@@ -65,8 +63,7 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
             OnCorrupt::Fail
         },
     };
-    let ds = OpenedDataset::open(&a.data, &a.dataset, &registry, opts)
-        .with_context(|| format!("opening {} as `{}`", a.data.display(), a.dataset))?;
+    let ds = open_dataset(&a.data, &a.dataset, &registry, opts)?;
     let order = match a.action_order {
         OrderArg::TranslationFirst => ActionOrder::TranslationFirst,
         OrderArg::RotationFirst => ActionOrder::RotationFirst,

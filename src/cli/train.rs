@@ -11,17 +11,15 @@ pub struct TrainArgs {
     /// Training recipe: a built-in name (demo, oxe-pretrain, finetune) or a JSON file.
     #[arg(long, short = 'c', required_unless_present = "resume")]
     pub config: Option<String>,
-    /// Override a recipe field, e.g. `--set max_steps=200` or
-    /// `--set config.model.attention=causal` (repeatable; value parsed as JSON). On --resume
-    /// the overrides apply to the saved recipe (changing more than max_steps breaks bit-exact
-    /// continuation).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub overrides: super::SetOpts,
     /// Run directory for checkpoints (step-N/, latest), metrics.jsonl and loss.png
     /// (default: runs/<recipe name>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Continue the run in this directory from its `latest` checkpoint, bit for bit.
+    /// Continue the run in this directory from its `latest` checkpoint, bit for bit (`--set`
+    /// then applies to the saved recipe; changing more than max_steps breaks bit-exact
+    /// continuation).
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "run_dir")]
     pub resume: Option<PathBuf>,
     /// Print the resolved recipe as JSON and exit.
@@ -40,7 +38,7 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
         }
         None => {
             let name = a.config.as_deref().expect("clap: required");
-            let r = TrainConfig::load(name, &a.set)
+            let r = TrainConfig::load(name, &a.overrides.set)
                 .with_context(|| format!("loading recipe `{name}`"))?;
             let dir = a.run_dir.clone().unwrap_or_else(|| {
                 PathBuf::from("runs").join(r.name.clone().unwrap_or_else(|| "run".into()))
@@ -52,7 +50,11 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
         println!("{}", recipe.to_json_pretty());
         return Ok(());
     }
-    let overrides = if resume { a.set.clone() } else { vec![] };
+    let overrides = if resume {
+        a.overrides.set.clone()
+    } else {
+        vec![]
+    };
     let t0 = std::time::Instant::now();
     let s = train(
         recipe,

@@ -9,7 +9,7 @@
 //!
 //! One set of parameters is drawn per **window** and applied to all of its frames: the video
 //! target is a continuous clip, and a crop or colour that changed from frame to frame would be
-//! motion the model is asked to predict. The parameters come from a [`Rng`] seeded by the
+//! motion the model is asked to predict. The parameters come from a [`SplitMix64`] seeded by the
 //! loader's per-visit seed, so a window is reproducible for any worker count.
 //!
 //! Colour ops are torchvision's functional ops on float images in [0, 1]
@@ -18,8 +18,8 @@
 //! (area fraction in `scale`, log-uniform aspect ratio, 10 tries then a center crop) and resizes
 //! back bilinearly (half-pixel centres, as `F.interpolate(align_corners=False)`).
 
-use super::loader::Rng;
 use super::window::{Window, WindowSpec};
+use crate::util::rng::SplitMix64;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -130,12 +130,12 @@ pub struct AugmentParams {
     pub hue: Option<f32>,
 }
 
-fn uniform(rng: &mut Rng, lo: f64, hi: f64) -> f64 {
+fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * rng.f64()
 }
 
 /// torchvision `RandomResizedCrop.get_params`.
-pub fn crop_params(rng: &mut Rng, h: usize, w: usize, c: &CropConfig) -> CropBox {
+pub fn crop_params(rng: &mut SplitMix64, h: usize, w: usize, c: &CropConfig) -> CropBox {
     let area = (h * w) as f64;
     let (lr0, lr1) = (c.ratio[0].ln(), c.ratio[1].ln());
     for _ in 0..CROP_TRIES {
@@ -173,7 +173,7 @@ pub fn crop_params(rng: &mut Rng, h: usize, w: usize, c: &CropConfig) -> CropBox
 
 impl AugmentParams {
     /// Draws one window's parameters (`None` everywhere when augmentation is off).
-    pub fn sample(cfg: &AugmentConfig, rng: &mut Rng, h: usize, w: usize) -> Self {
+    pub fn sample(cfg: &AugmentConfig, rng: &mut SplitMix64, h: usize, w: usize) -> Self {
         if !cfg.enabled {
             return Self {
                 crop: None,
@@ -354,7 +354,7 @@ pub fn augment_windows(windows: &mut [Window], spec: &WindowSpec, cfg: &AugmentC
     if !cfg.enabled {
         return;
     }
-    let mut rng = Rng::new(seed ^ AUGMENT_SALT);
+    let mut rng = SplitMix64::new(seed ^ AUGMENT_SALT);
     for w in windows {
         let p = AugmentParams::sample(cfg, &mut rng, spec.height, spec.width);
         apply(&mut w.frames, spec, &p);
@@ -375,7 +375,7 @@ mod tests {
     }
 
     fn frames(n: usize, seed: u64) -> Vec<f32> {
-        let mut r = Rng::new(seed);
+        let mut r = SplitMix64::new(seed);
         (0..n).map(|_| r.f64() as f32 * 2.0 - 1.0).collect()
     }
 
@@ -386,7 +386,7 @@ mod tests {
         let mut x = orig.clone();
         let cfg = AugmentConfig::default();
         assert!(!cfg.enabled);
-        let mut rng = Rng::new(3);
+        let mut rng = SplitMix64::new(3);
         let p = AugmentParams::sample(&cfg, &mut rng, 8, 10);
         apply(&mut x, &s, &p);
         assert_eq!(x, orig);
@@ -416,14 +416,20 @@ mod tests {
             enabled: true,
             ..Default::default()
         };
-        let a = AugmentParams::sample(&cfg, &mut Rng::new(11), 64, 64);
-        assert_eq!(a, AugmentParams::sample(&cfg, &mut Rng::new(11), 64, 64));
-        assert_ne!(a, AugmentParams::sample(&cfg, &mut Rng::new(12), 64, 64));
+        let a = AugmentParams::sample(&cfg, &mut SplitMix64::new(11), 64, 64);
+        assert_eq!(
+            a,
+            AugmentParams::sample(&cfg, &mut SplitMix64::new(11), 64, 64)
+        );
+        assert_ne!(
+            a,
+            AugmentParams::sample(&cfg, &mut SplitMix64::new(12), 64, 64)
+        );
         // Two identical frames stay identical after augmentation (one parameter set).
         let s = spec(16, 16, 5);
         let f = frames(3 * 256, 5);
         let mut x: Vec<f32> = (0..5).flat_map(|_| f.clone()).collect();
-        let p = AugmentParams::sample(&cfg, &mut Rng::new(4), 16, 16);
+        let p = AugmentParams::sample(&cfg, &mut SplitMix64::new(4), 16, 16);
         apply(&mut x, &s, &p);
         let n = 3 * 256;
         for k in 1..5 {
@@ -439,7 +445,7 @@ mod tests {
             ratio: [1.0, 1.0],
         };
         for seed in 0..50 {
-            let b = crop_params(&mut Rng::new(seed), 256, 256, &c);
+            let b = crop_params(&mut SplitMix64::new(seed), 256, 256, &c);
             // sqrt(0.9 * 256^2) = 242.86 -> 243, square, inside the frame.
             assert_eq!((b.height, b.width), (243, 243));
             assert!(b.top + b.height <= 256 && b.left + b.width <= 256);
@@ -449,7 +455,7 @@ mod tests {
             ratio: [0.75, 4.0 / 3.0],
         };
         for seed in 0..50 {
-            let b = crop_params(&mut Rng::new(seed), 40, 60, &c);
+            let b = crop_params(&mut SplitMix64::new(seed), 40, 60, &c);
             let area = (b.height * b.width) as f64 / 2400.0;
             assert!(b.top + b.height <= 40 && b.left + b.width <= 60, "{b:?}");
             assert!(area > 0.45 && area < 1.0, "{area}");

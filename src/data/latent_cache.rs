@@ -271,7 +271,7 @@ impl CacheIndex {
     pub fn write(&self, dir: &Path) -> Result<()> {
         let bytes = serde_json::to_vec_pretty(self)
             .map_err(|e| Error::msg(format!("serialising the cache index: {e}")))?;
-        write_atomic_synced(&dir.join(INDEX_FILE), &bytes)?;
+        crate::util::fs::write_atomic(&dir.join(INDEX_FILE), &bytes)?;
         let j = dir.join(JOURNAL_FILE);
         match std::fs::remove_file(&j) {
             Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(&j, e)),
@@ -307,28 +307,6 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect()
-}
-
-/// Writes `bytes` to a temporary file next to `path`, fsyncs it and renames it over `path`.
-pub fn write_atomic_synced(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
-        f.sync_all().map_err(|e| Error::io(&tmp, e))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
-    if let Some(dir) = path.parent() {
-        // Persist the rename itself (best effort: not every filesystem can fsync a directory).
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-    }
-    Ok(())
 }
 
 /// Serialises named CPU tensors to safetensors bytes (names sorted, as the format does).

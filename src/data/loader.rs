@@ -11,42 +11,12 @@ use super::augment::{augment_windows, AugmentConfig};
 use super::source::OpenedDataset;
 use super::stats::NormStats;
 use super::window::{make_windows, Window, WindowSpec};
+use crate::util::rng::SplitMix64;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-
-/// SplitMix64: a tiny seeded generator whose stream never changes across versions.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    /// Uniform in 0..n.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.f64() * n as f64) as usize % n.max(1)
-    }
-    /// Fisher-Yates.
-    pub fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            v.swap(i, self.below(i + 1));
-        }
-    }
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -91,7 +61,7 @@ struct Job {
 /// Plans job k from the seed: dataset by weight, then the next episode of that dataset's
 /// shuffled epoch order.
 struct Planner {
-    rng: Rng,
+    rng: SplitMix64,
     weights: Vec<f64>,
     orders: Vec<Vec<usize>>,
     cursors: Vec<usize>,
@@ -101,7 +71,7 @@ impl Planner {
     fn new(seed: u64, sizes: &[usize], weights: &[f64]) -> Self {
         let total: f64 = weights.iter().sum();
         Self {
-            rng: Rng::new(seed),
+            rng: SplitMix64::new(seed),
             weights: weights.iter().map(|w| w / total).collect(),
             orders: sizes.iter().map(|_| Vec::new()).collect(),
             cursors: sizes.to_vec(),
@@ -139,7 +109,7 @@ fn starts(n: usize, k: usize, seed: u64) -> Vec<usize> {
     if k == 0 {
         return (0..n).collect();
     }
-    let mut r = Rng::new(seed);
+    let mut r = SplitMix64::new(seed);
     (0..k).map(|_| r.below(n)).collect()
 }
 

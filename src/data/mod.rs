@@ -13,6 +13,7 @@ pub mod image;
 pub mod latent_cache;
 pub mod lerobot;
 pub mod loader;
+pub mod open;
 pub mod preprocess;
 pub mod proprio;
 pub mod registry;

@@ -29,20 +29,21 @@
 //! `norm_stats` defaults to the bundle's `norm_stats.json` and must hold every dataset.
 
 use super::latent_cache::{
-    component_fingerprint, file_fingerprint, safetensors_bytes, sha256_hex, write_atomic_synced,
-    CacheIndex, ComponentId, SampleMeta, SampleShapes, ShardEntry, ShardKind, FORMAT,
-    FORMAT_VERSION, T_ACTIONS, T_ACTIONS_RAW, T_ACTION_MASK, T_EMBEDDINGS, T_FRAME_MASK,
-    T_INSTRUCTION, T_LOGVAR, T_MEAN, T_SAMPLE,
+    component_fingerprint, file_fingerprint, safetensors_bytes, sha256_hex, CacheIndex,
+    ComponentId, SampleMeta, SampleShapes, ShardEntry, ShardKind, FORMAT, FORMAT_VERSION,
+    T_ACTIONS, T_ACTIONS_RAW, T_ACTION_MASK, T_EMBEDDINGS, T_FRAME_MASK, T_INSTRUCTION, T_LOGVAR,
+    T_MEAN, T_SAMPLE,
 };
+use super::open::open_dataset;
 use super::registry::Registry;
 use super::rlds::ReadOptions;
 use super::source::{Frames, OpenedDataset};
 use super::stats::{read_norm_stats, NormStats};
 use super::transforms::{instruction, ACTION_DIM};
 use super::window::{action_chunk, make_windows, WindowSpec, VAE_TIME_STRIDE};
+use crate::bundle::{Bundle, BundleOverrides};
 use crate::models::t5::{T5Encoder, T5Tokenizer};
 use crate::models::vae::{AutoencoderKLCogVideoX, VaeConfig, VaeParts};
-use crate::pipeline::bundle::{Bundle, BundleOverrides};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -192,10 +193,7 @@ pub fn prepare(cfg: &PreprocessConfig) -> Result<Prepared> {
         ..WindowSpec::default()
     });
     spec.validate()?;
-    let registry = match &cfg.registry {
-        Some(p) => Registry::with_file(p)?,
-        None => Registry::builtin(),
-    };
+    let registry = Registry::load(cfg.registry.as_deref())?;
     let stats_path = cfg
         .norm_stats
         .clone()
@@ -211,9 +209,7 @@ pub fn prepare(cfg: &PreprocessConfig) -> Result<Prepared> {
     let mut datasets = Vec::new();
     let mut stats = NormStats::new();
     for d in &cfg.datasets {
-        let ds = OpenedDataset::open(&d.path, &d.name, &registry, ReadOptions::default()).map_err(
-            |e| Error::msg(format!("opening {} as `{}`: {e}", d.path.display(), d.name)),
-        )?;
+        let ds = open_dataset(&d.path, &d.name, &registry, ReadOptions::default())?;
         let st = all.get(&ds.name).ok_or_else(|| {
             Error::msg(format!(
                 "{}: no entry for dataset `{}` (has: {}); run `videovla stats --dataset {}`",
@@ -525,7 +521,7 @@ fn write_shard(
     tensors: &[(&str, &Tensor)],
 ) -> Result<ShardEntry> {
     let bytes = safetensors_bytes(tensors)?;
-    write_atomic_synced(&dir.join(file), &bytes)?;
+    crate::util::fs::write_atomic(&dir.join(file), &bytes)?;
     Ok(ShardEntry {
         file: file.to_string(),
         start,

@@ -117,6 +117,14 @@ impl Registry {
         }
     }
 
+    /// The built-ins, plus the entries of `file` when one is given (`--registry FILE.json`).
+    pub fn load(file: Option<&Path>) -> Result<Self> {
+        match file {
+            Some(p) => Self::with_file(p),
+            None => Ok(Self::builtin()),
+        }
+    }
+
     /// Built-ins plus the entries of `path` (which override same-named ones).
     pub fn with_file(path: &Path) -> Result<Self> {
         let mut r = Self::builtin();

@@ -197,7 +197,7 @@ impl DimStats {
 /// interrupted `videovla stats` never leaves a truncated file behind.
 pub fn write_norm_stats(path: &Path, stats: &NormStats) -> Result<()> {
     let text = serde_json::to_string_pretty(stats).map_err(|e| Error::msg(e.to_string()))?;
-    super::latent_cache::write_atomic_synced(path, (text + "\n").as_bytes())
+    crate::util::fs::write_atomic(path, (text + "\n").as_bytes())
 }
 
 pub fn read_norm_stats(path: &Path) -> Result<NormStats> {

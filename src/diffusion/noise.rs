@@ -1,76 +1,12 @@
-//! Noise for the samplers and the training objective: a seeded generator (reproducible across
-//! platforms and crate versions, no dependency) or an injected list of tensors consumed in the
+//! Noise for the samplers and the training objective: a seeded generator ([`Rng`], reproducible
+//! across platforms and crate versions) or an injected list of tensors consumed in the
 //! sampler's documented draw order (tests replay the reference's recorded draws this way).
 
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::VecDeque;
 
-/// xoshiro256** seeded through splitmix64.
-#[derive(Debug, Clone)]
-pub struct Rng {
-    s: [u64; 4],
-    spare: Option<f64>,
-}
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        let mut z = seed;
-        let mut next = || {
-            z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut x = z;
-            x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            x ^ (x >> 31)
-        };
-        Self {
-            s: [next(), next(), next(), next()],
-            spare: None,
-        }
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        let r = self.s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
-        let t = self.s[1] << 17;
-        self.s[2] ^= self.s[0];
-        self.s[3] ^= self.s[1];
-        self.s[1] ^= self.s[2];
-        self.s[0] ^= self.s[3];
-        self.s[2] ^= t;
-        self.s[3] = self.s[3].rotate_left(45);
-        r
-    }
-
-    /// Uniform in [0, 1) with 53 random bits.
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Uniform integer in [lo, hi) (hi > lo), by rejection (no modulo bias).
-    pub fn range(&mut self, lo: usize, hi: usize) -> usize {
-        let n = (hi - lo) as u64;
-        let zone = u64::MAX - u64::MAX % n;
-        loop {
-            let r = self.next_u64();
-            if r < zone {
-                return lo + (r % n) as usize;
-            }
-        }
-    }
-
-    /// Standard normal (Box–Muller, both values used).
-    pub fn normal(&mut self) -> f64 {
-        if let Some(s) = self.spare.take() {
-            return s;
-        }
-        let u1 = 1.0 - self.uniform(); // (0, 1]
-        let u2 = self.uniform();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let th = 2.0 * std::f64::consts::PI * u2;
-        self.spare = Some(r * th.sin());
-        r * th.cos()
-    }
-}
+pub use crate::util::rng::Rng;
 
 /// Whether a draw is rounded to bf16 (the release draws the initial action noise with
 /// `randn_like` of a bf16 placeholder and casts it back to f32).
@@ -217,22 +153,6 @@ impl NoiseSource {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn seeded_is_reproducible_and_standard() {
-        let mut a = Rng::new(7);
-        let mut b = Rng::new(7);
-        let xs: Vec<f64> = (0..20000).map(|_| a.normal()).collect();
-        let ys: Vec<f64> = (0..20000).map(|_| b.normal()).collect();
-        assert_eq!(xs, ys);
-        let mean = xs.iter().sum::<f64>() / xs.len() as f64;
-        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64;
-        assert!(
-            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
-            "{mean} {var}"
-        );
-        assert_ne!(Rng::new(8).normal(), Rng::new(7).normal());
-    }
 
     #[test]
     fn injected_checks_shape_and_count() {

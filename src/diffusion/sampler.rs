@@ -40,7 +40,7 @@ pub struct Prediction {
 }
 
 /// A v-prediction network with its conditioning bound (text, image latent, robot id).
-/// The DiT (issue 8) implements it; tests implement it by replaying recorded outputs.
+/// The DiT implements it; tests implement it by replaying recorded outputs.
 pub trait Denoiser {
     fn predict_v(&mut self, input: &ModelInput) -> Result<Prediction>;
 }

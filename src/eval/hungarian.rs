@@ -1,41 +1,35 @@
 //! Minimum-cost assignment (the Hungarian algorithm, Kuhn–Munkres with row/column potentials and
-//! shortest augmenting paths, O(n² m)) on a dense `f64` cost matrix.
+//! shortest augmenting paths, O(n² m)) on a dense `f64` cost matrix (an `ndarray` view, so a
+//! tall matrix is solved through its transpose without a copy).
 //!
 //! Our own ~60 lines rather than `pathfinding::kuhn_munkres`: that one needs `Ord` weights (float
 //! costs scaled to integers, losing precision) and a maximisation flip, for a dependency we would
 //! use once.
 
 use crate::{Error, Result};
+use ndarray::ArrayView2;
 
-/// Assigns each row of an `n x m` cost matrix (row-major, any n, m) to a distinct column so the
-/// total cost is minimal; returns `(row, col)` pairs, `min(n, m)` of them, sorted by row.
-pub fn assign(cost: &[f64], n: usize, m: usize) -> Result<Vec<(usize, usize)>> {
-    if cost.len() != n * m {
+/// Assigns each row of an `n x m` cost matrix (any n, m) to a distinct column so the total cost
+/// is minimal; returns `(row, col)` pairs, `min(n, m)` of them, sorted by row.
+pub fn assign(cost: ArrayView2<f64>) -> Result<Vec<(usize, usize)>> {
+    if let Some(((i, j), c)) = cost.indexed_iter().find(|(_, c)| !c.is_finite()) {
         return Err(Error::msg(format!(
-            "assignment: cost has {} entries, expected {n} x {m}",
-            cost.len()
+            "assignment: cost[{i}][{j}] = {c} is not finite"
         )));
     }
-    if let Some(i) = cost.iter().position(|c| !c.is_finite()) {
-        return Err(Error::msg(format!(
-            "assignment: cost[{}][{}] = {} is not finite",
-            i / m.max(1),
-            i % m.max(1),
-            cost[i]
-        )));
-    }
+    let (n, m) = cost.dim();
     if n == 0 || m == 0 {
         return Ok(Vec::new());
     }
     if n > m {
-        let t: Vec<f64> = (0..m * n).map(|k| cost[(k % n) * m + k / n]).collect();
+        // The shortest-path formulation needs rows <= columns: solve the transpose.
         let mut p: Vec<(usize, usize)> =
-            assign(&t, m, n)?.into_iter().map(|(c, r)| (r, c)).collect();
+            assign(cost.t())?.into_iter().map(|(c, r)| (r, c)).collect();
         p.sort_unstable();
         return Ok(p);
     }
     // Rows/cols 1-based inside, 0 = the virtual start column (e-maxx formulation).
-    let c = |i: usize, j: usize| cost[(i - 1) * m + (j - 1)];
+    let c = |i: usize, j: usize| cost[[i - 1, j - 1]];
     let (mut u, mut v) = (vec![0.0; n + 1], vec![0.0; m + 1]);
     let mut owner = vec![0usize; m + 1];
     let mut way = vec![0usize; m + 1];
@@ -95,43 +89,34 @@ pub fn assign(cost: &[f64], n: usize, m: usize) -> Result<Vec<(usize, usize)>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ndarray::{array, Array2};
 
-    fn total(cost: &[f64], m: usize, p: &[(usize, usize)]) -> f64 {
-        p.iter().map(|&(i, j)| cost[i * m + j]).sum()
+    fn total(cost: &Array2<f64>, p: &[(usize, usize)]) -> f64 {
+        p.iter().map(|&(i, j)| cost[[i, j]]).sum()
     }
 
     /// Every injective map of the smaller side into the larger.
-    fn brute(cost: &[f64], n: usize, m: usize) -> f64 {
-        fn rec(
-            cost: &[f64],
-            n: usize,
-            m: usize,
-            i: usize,
-            used: &mut Vec<bool>,
-            rows_first: bool,
-        ) -> f64 {
-            let (a, b) = if rows_first { (n, m) } else { (m, n) };
-            if i == a {
+    fn brute(cost: ArrayView2<f64>) -> f64 {
+        fn rec(cost: ArrayView2<f64>, i: usize, used: &mut Vec<bool>) -> f64 {
+            if i == cost.nrows() {
                 return 0.0;
             }
             let mut best = f64::INFINITY;
-            for j in 0..b {
+            for j in 0..cost.ncols() {
                 if !used[j] {
                     used[j] = true;
-                    let c = if rows_first {
-                        cost[i * m + j]
-                    } else {
-                        cost[j * m + i]
-                    };
-                    best = best.min(c + rec(cost, n, m, i + 1, used, rows_first));
+                    best = best.min(cost[[i, j]] + rec(cost, i + 1, used));
                     used[j] = false;
                 }
             }
             best
         }
-        let rows_first = n <= m;
-        let mut used = vec![false; n.max(m)];
-        rec(cost, n, m, 0, &mut used, rows_first)
+        let cost = if cost.nrows() <= cost.ncols() {
+            cost
+        } else {
+            cost.reversed_axes()
+        };
+        rec(cost, 0, &mut vec![false; cost.ncols()])
     }
 
     #[test]
@@ -147,18 +132,16 @@ mod tests {
         for trial in 0..200 {
             let n = 1 + trial % 6;
             let m = 1 + (trial / 6) % 6;
-            let cost: Vec<f64> = (0..n * m)
-                .map(|_| {
-                    let x = next();
-                    // Some ties and negative costs too.
-                    if trial % 3 == 0 {
-                        (x * 4.0).floor() - 1.0
-                    } else {
-                        x * 10.0 - 3.0
-                    }
-                })
-                .collect();
-            let p = assign(&cost, n, m).unwrap();
+            let cost = Array2::from_shape_simple_fn((n, m), || {
+                let x = next();
+                // Some ties and negative costs too.
+                if trial % 3 == 0 {
+                    (x * 4.0).floor() - 1.0
+                } else {
+                    x * 10.0 - 3.0
+                }
+            });
+            let p = assign(cost.view()).unwrap();
             assert_eq!(p.len(), n.min(m));
             let mut rows: Vec<_> = p.iter().map(|x| x.0).collect();
             let mut cols: Vec<_> = p.iter().map(|x| x.1).collect();
@@ -166,9 +149,9 @@ mod tests {
             cols.sort_unstable();
             cols.dedup();
             assert_eq!((rows.len(), cols.len()), (n.min(m), n.min(m)));
-            let want = brute(&cost, n, m);
+            let want = brute(cost.view());
             assert!(
-                (total(&cost, m, &p) - want).abs() < 1e-9,
+                (total(&cost, &p) - want).abs() < 1e-9,
                 "{n}x{m}: {p:?} vs {want}"
             );
         }
@@ -177,10 +160,16 @@ mod tests {
     #[test]
     fn hand_checked_and_errors() {
         // The classic 3x3 example: optimum 5 (row0->col1, row1->col0, row2->col2).
-        let c = [4.0, 1.0, 3.0, 2.0, 0.0, 5.0, 3.0, 2.0, 2.0];
-        assert_eq!(assign(&c, 3, 3).unwrap(), vec![(0, 1), (1, 0), (2, 2)]);
-        assert!(assign(&c, 2, 3).is_err());
-        assert!(assign(&[f64::NAN], 1, 1).is_err());
-        assert!(assign(&[], 0, 4).unwrap().is_empty());
+        let c = array![[4.0, 1.0, 3.0], [2.0, 0.0, 5.0], [3.0, 2.0, 2.0]];
+        assert_eq!(assign(c.view()).unwrap(), vec![(0, 1), (1, 0), (2, 2)]);
+        // A tall matrix is solved through its transpose.
+        assert_eq!(assign(c.t()).unwrap(), vec![(0, 1), (1, 0), (2, 2)]);
+        let e = assign(array![[1.0, f64::NAN]].view())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cost[0][1] = NaN"), "{e}");
+        assert!(assign(Array2::<f64>::zeros((0, 4)).view())
+            .unwrap()
+            .is_empty());
     }
 }

@@ -260,20 +260,13 @@ pub fn motion_similarity(
         return Ok(report);
     }
     let start = |t: &Tracks, i: usize| (t.tracks[i][0].0 / size, t.tracks[i][0].1 / size);
-    let cost: Vec<f64> = fa
-        .iter()
-        .flat_map(|&i| {
-            let a = start(&ta, i);
-            fb.iter().map(move |&j| (j, a))
-        })
-        .map(|(j, a)| {
-            let b = start(&tb, j);
-            ((a.0 - b.0) as f64).hypot((a.1 - b.1) as f64)
-        })
-        .collect();
-    let pairs = hungarian::assign(&cost, fa.len(), fb.len())?;
+    let cost = ndarray::Array2::from_shape_fn((fa.len(), fb.len()), |(r, c)| {
+        let (a, b) = (start(&ta, fa[r]), start(&tb, fb[c]));
+        ((a.0 - b.0) as f64).hypot((a.1 - b.1) as f64)
+    });
+    let pairs = hungarian::assign(cost.view())?;
     for (r, c) in pairs {
-        let d = cost[r * fb.len() + c] as f32;
+        let d = cost[[r, c]] as f32;
         if p.max_match_distance.is_some_and(|m| d > m) {
             continue;
         }

@@ -4,19 +4,15 @@
 //! first and is dropped (or the embedding comes from the cache); the VAE encodes the observation;
 //! the DiT (mmap'd/loaded in the chosen dtype) samples; the VAE decoder runs only for `imagine`.
 
-pub mod bundle;
-pub mod hub;
 pub mod norm;
 pub mod observation;
 
-pub use bundle::{
+pub use crate::bundle::hub::HubOptions;
+pub use crate::bundle::{
     resolve_source, resolve_source_with, Bundle, BundleOverrides, Component, DitWeights,
+    RELEASED_ROBOT_ID,
 };
-pub use hub::HubOptions;
 pub use observation::{load_observation, observation_tensor};
-
-/// The robot id the released `sample_video_action.py` passes (it uses `action_dim`, 7).
-pub const RELEASED_ROBOT_ID: u32 = 7;
 
 use crate::diffusion::{
     build_sampler, Branches, Denoiser, ModelInput, NoiseSource, Prediction, SampleShape,
@@ -24,7 +20,7 @@ use crate::diffusion::{
 };
 use crate::models::t5::{encode_instructions, EmbeddingCache, EncodeOptions, T5Tokenizer};
 use crate::models::transformer::{DitInputs, RopeTables, Transformer};
-use crate::models::vae::{AutoencoderKLCogVideoX, VaeParts};
+use crate::models::vae::{from_dit_latents, to_dit_latents, AutoencoderKLCogVideoX, VaeParts};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::time::Instant;
@@ -253,7 +249,7 @@ pub fn image_latents(
         Some(n) => posterior.sample_with_noise(&n.to_dtype(posterior.mode().dtype())?)?,
         None => posterior.sample(seed ^ OBS_NOISE_SALT)?,
     };
-    let z0 = (z0.to_dtype(DType::F32)? * scaling_factor)?.permute((0, 2, 1, 3, 4))?; // B,1,C,h,w
+    let z0 = to_dit_latents(&z0, scaling_factor)?; // B,1,C,h,w
     let (b, _, c, lh, lw) = z0.dims5()?;
     if frames > 1 {
         Ok(Tensor::cat(
@@ -356,8 +352,7 @@ pub fn predict(
         true => {
             let vae =
                 AutoencoderKLCogVideoX::load_parts(&bundle.vae, vae_dt, dev, VaeParts::Decoder)?;
-            let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?
-                .to_dtype(vae.dtype())?;
+            let z = from_dit_latents(&out.video, cfg.vae.scaling_factor)?.to_dtype(vae.dtype())?;
             Some(vae.decode(&z)?.to_dtype(DType::F32)?)
         }
         false => None,

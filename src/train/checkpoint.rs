@@ -8,6 +8,7 @@
 //! leftover temp directories are removed by the next run.
 
 use super::config::TrainConfig;
+use crate::util::fs::{sync_dir, sync_file, write_atomic};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -45,39 +46,6 @@ pub fn step_dir_name(step: usize) -> String {
     format!("step-{step}")
 }
 
-fn fsync_file(p: &Path) -> Result<()> {
-    std::fs::File::open(p)
-        .and_then(|f| f.sync_all())
-        .map_err(|e| Error::io(p, e))
-}
-
-fn fsync_dir(p: &Path) -> Result<()> {
-    // Directories can be opened read-only and fsync'd on Unix; elsewhere this is best effort.
-    match std::fs::File::open(p) {
-        Ok(f) => {
-            let _ = f.sync_all();
-            Ok(())
-        }
-        Err(e) => Err(Error::io(p, e)),
-    }
-}
-
-/// Writes `bytes` to `path` through a temp file (fsync'd) and a rename.
-pub fn write_durable(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name()
-            .map(|n| n.to_string_lossy())
-            .unwrap_or_default(),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    fsync_file(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
-    fsync_dir(dir)
-}
-
 /// What a checkpoint write needs.
 pub struct CheckpointData<'a> {
     /// videovla `config.json` text (component sources absolute).
@@ -98,7 +66,7 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let model = tmp.join(MODEL_FILE);
     candle_core::safetensors::save(d.model, &model)?;
-    fsync_file(&model)?;
+    sync_file(&model)?;
     if std::env::var(PAUSE_ENV)
         .ok()
         .and_then(|s| s.parse::<usize>().ok())
@@ -111,11 +79,11 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
     }
     let opt = tmp.join(OPTIMIZER_FILE);
     d.optimizer.save(&opt)?;
-    fsync_file(&opt)?;
+    sync_file(&opt)?;
     let files = [
-        (crate::pipeline::bundle::CONFIG_FILE, d.config_json.clone()),
+        (crate::bundle::CONFIG_FILE, d.config_json.clone()),
         (
-            crate::pipeline::bundle::NORM_STATS_FILE,
+            crate::bundle::NORM_STATS_FILE,
             serde_json::to_string_pretty(d.norm_stats).map_err(|e| Error::msg(e.to_string()))?
                 + "\n",
         ),
@@ -127,16 +95,16 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
     for (name, text) in files {
         let p = tmp.join(name);
         std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
-        fsync_file(&p)?;
+        sync_file(&p)?;
     }
-    fsync_dir(&tmp)?;
+    sync_dir(&tmp);
     let dst = run_dir.join(step_dir_name(step));
     if dst.exists() {
         std::fs::remove_dir_all(&dst).map_err(|e| Error::io(&dst, e))?;
     }
     std::fs::rename(&tmp, &dst).map_err(|e| Error::io(&dst, e))?;
-    fsync_dir(run_dir)?;
-    write_durable(
+    sync_dir(run_dir);
+    write_atomic(
         &run_dir.join(LATEST),
         format!("{}\n", step_dir_name(step)).as_bytes(),
     )?;

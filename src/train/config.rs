@@ -139,7 +139,7 @@ impl Default for HoldoutSection {
 }
 
 fn default_robot_id() -> u32 {
-    crate::pipeline::RELEASED_ROBOT_ID
+    crate::bundle::RELEASED_ROBOT_ID
 }
 fn default_episode_cache() -> usize {
     64

@@ -3,11 +3,12 @@
 //! checkpoint (no `lora_A`/`lora_B` tensors, `model.lora` removed from the config) atomically:
 //! everything goes to a temporary directory next to the output, is fsynced, then renamed.
 
+use crate::bundle::{CONFIG_FILE, NORM_STATS_FILE};
 use crate::models::transformer::lora::{
     is_lora_key, merge_into, strip_lora_file_prefix, LoraConfig, LORA_A_SUFFIX, LORA_TARGETS,
 };
 use crate::models::transformer::TransformerConfig;
-use crate::pipeline::bundle::{CONFIG_FILE, NORM_STATS_FILE};
+use crate::util::fs::sync_file;
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
 use serde_json::Value;
@@ -140,12 +141,6 @@ fn model_section(doc: &mut Value) -> &mut Value {
     }
 }
 
-fn fsync(path: &Path) -> Result<()> {
-    std::fs::File::open(path)
-        .and_then(|f| f.sync_all())
-        .map_err(|e| Error::io(path, e))
-}
-
 /// Reads `src` (a checkpoint directory with `config.json` carrying `model.lora`, or a run
 /// directory), merges, and writes `dst` (must not exist unless `overwrite`): `config.json`
 /// without `lora` (relative component paths made absolute when they exist next to the source),
@@ -230,20 +225,21 @@ pub fn merge_lora_checkpoint(
     let write = || -> Result<()> {
         let model = tmp.join(MERGED_MODEL_FILE);
         candle_core::safetensors::save(&tensors, &model)?;
-        fsync(&model)?;
+        sync_file(&model)?;
         let c = tmp.join(CONFIG_FILE);
         let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::msg(e.to_string()))?;
         std::fs::write(&c, text + "\n").map_err(|e| Error::io(&c, e))?;
-        fsync(&c)?;
+        sync_file(&c)?;
         let ns = src.join(NORM_STATS_FILE);
         if ns.is_file() {
             let d = tmp.join(NORM_STATS_FILE);
-            std::fs::copy(&ns, &d).map_err(|e| Error::io(&d, e))?;
-            fsync(&d)?;
+            let bytes = std::fs::read(&ns).map_err(|e| Error::io(&ns, e))?;
+            std::fs::write(&d, bytes).map_err(|e| Error::io(&d, e))?;
+            sync_file(&d)?;
         }
-        fsync(&tmp)?;
+        sync_file(&tmp)?;
         std::fs::rename(&tmp, dst).map_err(|e| Error::io(dst, e))?;
-        fsync(&parent)
+        sync_file(&parent)
     };
     if let Err(e) = write() {
         let _ = std::fs::remove_dir_all(&tmp);

@@ -74,7 +74,7 @@ impl MetricsLog {
             if !body.is_empty() {
                 body.push('\n');
             }
-            crate::video::write_atomic(&path, body.as_bytes())?;
+            crate::util::fs::write_atomic(&path, body.as_bytes())?;
         } else if resume_step.is_none() && path.is_file() {
             std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
         }

@@ -1,4 +1,4 @@
-//! `videovla train`: the training loop of issue 6 (see `trainer`), its recipe (`config`),
+//! `videovla train`: the training loop (`trainer`), its recipe (`config`),
 //! trainable/frozen parameters behind one `VarBuilder` (`params`), AdamW + clipping +
 //! accumulation (`optim`), the LR schedule (`lr`), atomic checkpoints (`checkpoint`),
 //! `metrics.jsonl` (`metrics`) and `loss.png` (`plot`).

@@ -179,7 +179,7 @@ pub fn render(title: &str, xlabel: &str, series: &[Series]) -> RgbImage {
 /// Renders and writes the chart atomically.
 pub fn write(path: &Path, title: &str, xlabel: &str, series: &[Series]) -> Result<()> {
     let img = render(title, xlabel, series);
-    crate::video::write_atomic(path, &crate::video::png_bytes(&img)?)
+    crate::util::fs::write_atomic(path, &crate::video::png_bytes(&img)?)
 }
 
 #[cfg(test)]

@@ -19,8 +19,10 @@ use super::config::{InitFrom, Precision, TrainConfig};
 use super::metrics::{MetricsLog, TrainRecord, ValRecord};
 use super::optim::{clip_grad_norm, global_norm, AdamW, AdamWParams, GradAccum};
 use super::params::{fresh_tensor, TrainParams};
+use crate::bundle::{resolve_source, Component};
 use crate::config::Config;
 use crate::data::latent_cache::{component_fingerprint, sha256_hex, LatentCache, LatentSample};
+use crate::data::open::open_dataset;
 use crate::data::registry::Registry;
 use crate::data::rlds::{Episode, ReadOptions};
 use crate::data::source::{Frames, OpenedDataset};
@@ -39,7 +41,7 @@ use crate::models::transformer::{
     Objective, Transformer,
 };
 use crate::models::vae::{AutoencoderKLCogVideoX, DiagonalGaussian, VaeParts};
-use crate::pipeline::{resolve_source, Component, DitDenoiser};
+use crate::pipeline::DitDenoiser;
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::{BTreeSet, HashMap, VecDeque};
@@ -371,10 +373,7 @@ fn components(cfg: &Config) -> Result<Components> {
 /// Opens the datasets, splits episodes, computes (or reads) the norm stats and gathers the
 /// instructions of every episode (one pass over the data).
 fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
-    let registry = match &r.data.registry {
-        Some(p) => Registry::with_file(Path::new(p))?,
-        None => Registry::builtin(),
-    };
+    let registry = Registry::load(r.data.registry.as_deref().map(Path::new))?;
     let spec = WindowSpec {
         num_frames: r.config.model.sample_frames,
         frame_stride: r.data.window.frame_stride,
@@ -393,8 +392,7 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
         .chain(r.data.holdout.datasets.iter().map(|d| (d, true)));
     for (i, (d, val_only)) in entries.enumerate() {
         let dir = PathBuf::from(d.path.as_deref().unwrap_or(&r.data.root));
-        let ds = OpenedDataset::open(&dir, &d.name, &registry, ReadOptions::default())
-            .map_err(|e| Error::msg(format!("opening {} as `{}`: {e}", dir.display(), d.name)))?;
+        let ds = open_dataset(&dir, &d.name, &registry, ReadOptions::default())?;
         let n = ds.num_episodes();
         if n == 0 {
             return Err(Error::msg(format!("dataset `{}` has no episodes", d.name)));
@@ -415,7 +413,8 @@ fn open_data(r: &TrainConfig) -> Result<(Data, BTreeSet<String>)> {
                 let k = (r.data.holdout.fraction * n as f64).ceil() as usize;
                 let k = k.min(n.saturating_sub(1));
                 let mut o: Vec<usize> = (0..n).collect();
-                let mut rng = crate::data::loader::Rng::new(mix(&[r.seed, SPLIT_SALT, i as u64]));
+                let mut rng =
+                    crate::util::rng::SplitMix64::new(mix(&[r.seed, SPLIT_SALT, i as u64]));
                 rng.shuffle(&mut o);
                 let mut h = o[..k].to_vec();
                 h.sort();
@@ -1252,7 +1251,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
     };
     let log = MetricsLog::open(run_dir, resume_from.as_ref().map(|_| state.step))?;
     let recipe_path = run_dir.join("recipe.json");
-    crate::video::write_atomic(&recipe_path, (r.to_json_pretty() + "\n").as_bytes())?;
+    crate::util::fs::write_atomic(&recipe_path, (r.to_json_pretty() + "\n").as_bytes())?;
     let config_json = comps.config.to_json_pretty() + "\n";
 
     // Fixed held-out windows (validation loss and open loop).

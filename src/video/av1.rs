@@ -7,7 +7,7 @@
 //! took, and the panic cannot unwind through the C ABI: memorysafety/rav1d#1497); with two, a
 //! corrupt stream comes back as `EINVAL` (tests/video_decode.rs `corrupt_av1_is_an_error_not_an_abort`).
 //! Pictures are 8-bit 4:2:0 (what LeRobot writes: `libsvtav1`, `yuv420p`) and are converted to
-//! RGB8 with the same FFmpeg-compatible converter as H.264 ([`super::decode`]). Film grain is
+//! RGB8 with the same FFmpeg-compatible converter as H.264 ([`super::yuv`]). Film grain is
 //! applied (dav1d's default, and FFmpeg's). Other layouts or bit depths are reported, not guessed.
 
 use crate::{Error, Result};
@@ -175,5 +175,5 @@ fn picture_to_rgb(pic: &Dav1dPicture) -> Result<RgbImage> {
             std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), sc * ch),
         )
     };
-    Ok(super::decode::yuv420_to_rgb(y, u, v, (w, h), (sy, sc, sc)))
+    Ok(super::yuv::yuv420_to_rgb(y, u, v, (w, h), (sy, sc, sc)))
 }

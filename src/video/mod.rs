@@ -4,11 +4,14 @@
 
 #[cfg(feature = "av1")]
 mod av1;
+mod avc;
 pub mod decode;
 mod mp4;
 mod sheet;
+mod yuv;
 
-pub use self::mp4::{mp4_info, read_mp4_frames, write_mp4, Mp4Info};
+pub use self::mp4::{mp4_info, write_mp4, Mp4Info};
+pub use decode::read_mp4_frames;
 pub use sheet::{contact_sheet, draw_text, side_by_side, ContactSheet, GLYPH_PX};
 
 use crate::{Error, Result};
@@ -54,21 +57,6 @@ pub fn frames_from_tensor(video: &Tensor) -> Result<Vec<RgbImage>> {
         .collect()
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory, then renames.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
-pub(crate) fn tmp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
-}
-
 /// Encodes one image as PNG bytes.
 pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
     let mut buf = std::io::Cursor::new(Vec::new());
@@ -79,7 +67,7 @@ pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
 
 /// Saves an image as PNG (atomically).
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
-    write_atomic(path, &png_bytes(img)?)
+    crate::util::fs::write_atomic(path, &png_bytes(img)?)
 }
 
 /// Writes `frame_000.png`, `frame_001.png`, ... into `dir` (created if needed).

@@ -1,7 +1,8 @@
-//! H.264 MP4 writing (openh264 encoder + the `mp4` muxer) and reading back (for `--compare` and
-//! tests). The encoder emits Annex-B NAL units; MP4 wants SPS/PPS in the `avcC` box and
-//! length-prefixed (AVCC) samples, which is what the conversion below does.
+//! H.264 MP4 writing (openh264 encoder + the `mp4` muxer) and the size and rate of a written
+//! track; reading frames back is [`super::decode`]'s. The encoder emits Annex-B NAL units; MP4
+//! wants SPS/PPS in the `avcC` box and length-prefixed (AVCC) samples ([`super::avc`]).
 
+use super::avc::split_annex_b;
 use crate::{Error, Result};
 use image::RgbImage;
 use openh264::encoder::{
@@ -23,7 +24,7 @@ const NAL_SPS: u8 = 7;
 const NAL_PPS: u8 = 8;
 const NAL_IDR: u8 = 5;
 
-/// What [`read_mp4_frames`]' sibling [`mp4_info`] reports.
+/// What [`mp4_info`] reports.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Mp4Info {
     pub width: u32,
@@ -38,36 +39,6 @@ fn h264_err(e: openh264::Error) -> Error {
 
 fn mp4_err(path: &Path, e: ::mp4::Error) -> Error {
     Error::msg(format!("{}: MP4: {e}", path.display()))
-}
-
-/// Splits an Annex-B stream into NAL units (without start codes).
-fn split_annex_b(data: &[u8]) -> Vec<&[u8]> {
-    let mut starts = Vec::new();
-    let mut i = 0;
-    while i + 3 <= data.len() {
-        if data[i] == 0 && data[i + 1] == 0 && data[i + 2] == 1 {
-            starts.push(i + 3);
-            i += 3;
-        } else {
-            i += 1;
-        }
-    }
-    let mut out = Vec::with_capacity(starts.len());
-    for (k, &s) in starts.iter().enumerate() {
-        let mut e = if k + 1 < starts.len() {
-            starts[k + 1] - 3
-        } else {
-            data.len()
-        };
-        // A 4-byte start code leaves one extra zero before the next 00 00 01.
-        while e > s && data[e - 1] == 0 && k + 1 < starts.len() {
-            e -= 1;
-        }
-        if e > s {
-            out.push(&data[s..e]);
-        }
-    }
-    out
 }
 
 /// Pads odd sizes by one replicated row/column (4:2:0 needs even dimensions).
@@ -147,8 +118,22 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
         _ => return Err(Error::msg("H.264 encoder produced no SPS/PPS")),
     };
 
-    let tmp = super::tmp_path(path);
-    let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    crate::util::fs::write_atomic_with(path, |tmp| {
+        let file = std::fs::File::create(tmp).map_err(|e| Error::io(tmp, e))?;
+        mux_h264(file, path, (w, h), fps, sps, pps, samples)
+    })
+}
+
+/// Muxes length-prefixed H.264 samples into an MP4 with one video track.
+fn mux_h264(
+    file: std::fs::File,
+    path: &Path,
+    (w, h): (u32, u32),
+    fps: f64,
+    sps: Vec<u8>,
+    pps: Vec<u8>,
+    samples: Vec<(Vec<u8>, bool)>,
+) -> Result<()> {
     let mp4_config = ::mp4::Mp4Config {
         major_brand: "isom".parse().expect("fourcc"),
         minor_version: 512,
@@ -188,11 +173,7 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
     }
     writer.write_end().map_err(|e| mp4_err(path, e))?;
     use std::io::Write;
-    writer
-        .into_writer()
-        .flush()
-        .map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    writer.into_writer().flush().map_err(|e| Error::io(path, e))
 }
 
 fn open_video_track(
@@ -221,56 +202,6 @@ pub fn mp4_info(path: &Path) -> Result<Mp4Info> {
         frames: t.sample_count(),
         fps: t.frame_rate(),
     })
-}
-
-const START_CODE: [u8; 4] = [0, 0, 0, 1];
-
-/// The track's SPS and PPS as Annex-B NAL units (what a decoder must see before the first
-/// sample it decodes).
-pub(crate) fn parameter_sets_annex_b(t: &::mp4::Mp4Track, path: &Path) -> Result<Vec<u8>> {
-    let sps = t.sequence_parameter_set().map_err(|e| mp4_err(path, e))?;
-    let pps = t.picture_parameter_set().map_err(|e| mp4_err(path, e))?;
-    let mut head = Vec::with_capacity(sps.len() + pps.len() + 2 * START_CODE.len());
-    for p in [sps, pps] {
-        head.extend_from_slice(&START_CODE);
-        head.extend_from_slice(p);
-    }
-    Ok(head)
-}
-
-/// Appends the length-prefixed (AVCC) NAL units of MP4 sample `id` to `packet` in Annex-B form.
-pub(crate) fn avcc_to_annex_b(
-    mut b: &[u8],
-    packet: &mut Vec<u8>,
-    path: &Path,
-    id: u32,
-) -> Result<()> {
-    while b.len() >= 4 {
-        let len = u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize;
-        if len > b.len() - 4 {
-            return Err(Error::msg(format!(
-                "{}: sample {id} has a NAL unit past its end",
-                path.display()
-            )));
-        }
-        packet.extend_from_slice(&START_CODE);
-        packet.extend_from_slice(&b[4..4 + len]);
-        b = &b[4 + len..];
-    }
-    Ok(())
-}
-
-/// Decodes every frame of the video track (H.264, or AV1 with the `av1` feature) of an MP4 file
-/// to RGB, in presentation order.
-pub fn read_mp4_frames(path: &Path) -> Result<Vec<RgbImage>> {
-    let mut t = super::decode::VideoTrack::open(path)?;
-    if t.is_empty() {
-        return Err(Error::msg(format!(
-            "{}: the video track has no frames",
-            path.display()
-        )));
-    }
-    t.frames(0, t.len() - 1)
 }
 
 #[cfg(test)]
@@ -312,7 +243,7 @@ mod tests {
         let info = mp4_info(&path).unwrap();
         assert_eq!((info.width, info.height, info.frames), (64, 48, 13));
         assert!((info.fps - 8.0).abs() < 0.01, "fps {}", info.fps);
-        let back = read_mp4_frames(&path).unwrap();
+        let back = crate::video::read_mp4_frames(&path).unwrap();
         assert_eq!(back.len(), 13);
         let worst = frames
             .iter()

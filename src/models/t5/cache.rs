@@ -135,23 +135,12 @@ impl EmbeddingCache {
             )));
         }
         let path = self.path(key);
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
-        let tmp = self.dir.join(format!(
-            ".tmp-{}-{}-{nanos}.safetensors",
-            key.digest(),
-            std::process::id()
-        ));
         let emb = embedding.to_dtype(key.dtype)?.to_device(&Device::Cpu)?;
-        let written = safetensors::serialize_to_file([(TENSOR, &emb)], Some(key.metadata()), &tmp)
-            .map_err(|e| Error::checkpoint(&tmp, format!("writing cache entry: {e}")))
-            .and_then(|()| std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e)));
-        if written.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written.map(|()| path)
+        crate::util::fs::write_atomic_with(&path, |tmp| {
+            safetensors::serialize_to_file([(TENSOR, &emb)], Some(key.metadata()), tmp)
+                .map_err(|e| Error::checkpoint(tmp, format!("writing cache entry: {e}")))
+        })?;
+        Ok(path)
     }
 }
 

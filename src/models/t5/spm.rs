@@ -275,11 +275,6 @@ impl SpmModel {
         }
         Ok(m)
     }
-
-    /// Id of the piece spelled `s`.
-    pub fn piece_id(&self, s: &str) -> Option<usize> {
-        self.pieces.iter().position(|p| p.piece == s)
-    }
 }
 
 #[cfg(test)]

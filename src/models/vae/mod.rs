@@ -7,16 +7,19 @@
 //!   each causal conv's last two input frames across chunks, so memory is bounded by one chunk
 //!   and GroupNorm statistics are per chunk, as upstream.
 //! - Optional spatial tiling ([`Tiling`], upstream `enable_tiling` overlap/blend).
-//! - `scaling_factor` (0.7 for CogVideoX-5B / VideoVLA) is applied by callers, never inside.
+//! - `scaling_factor` (0.7 for CogVideoX-5B / VideoVLA) is applied by callers, never inside
+//!   ([`to_dit_latents`] / [`from_dit_latents`]).
 //!
 //! The CogVideoX VAE has no attention in its mid block; nothing to port there.
 
 pub mod config;
 pub mod conv;
+pub mod latents;
 pub mod layers;
 pub mod model;
 
 pub use config::VaeConfig;
+pub use latents::{from_dit_latents, to_dit_latents};
 pub use layers::ConvCache;
 pub use model::{
     frame_chunks, from_frame_major, gaussian_noise, to_frame_major, AutoencoderKLCogVideoX,

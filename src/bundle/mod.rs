@@ -4,12 +4,14 @@
 //! checkpoint (`pretrain_ckpt_light.pt` / a SAT directory) used directly with a config preset.
 //!
 //! Component sources (and the checkpoint itself) are local paths (relative to the bundle) or
-//! Hugging Face hub ids `org/name[@revision][:subfolder]`, resolved by [`super::hub`]: local
+//! Hugging Face hub ids `org/name[@revision][:subfolder]`, resolved by [`hub`]: local
 //! path, then the hub cache (`$HF_HUB_CACHE` / `$HF_HOME/hub`), then a download of only the
 //! needed files unless offline (`HF_HUB_OFFLINE=1`, `--offline`); a miss names the files needed,
 //! the repo and revision, and where we looked.
 
-use super::hub::{self, HubId, HubOptions, Kind};
+pub mod hub;
+
+use self::hub::{HubId, HubOptions, Kind};
 use crate::config::Config;
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -17,6 +19,9 @@ use std::path::{Path, PathBuf};
 /// File names inside a bundle directory.
 pub const CONFIG_FILE: &str = "config.json";
 pub const NORM_STATS_FILE: &str = "norm_stats.json";
+
+/// The robot id the released `sample_video_action.py` passes (it uses `action_dim`, 7).
+pub const RELEASED_ROBOT_ID: u32 = 7;
 
 /// Which component a source string names (decides the files looked for).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -291,8 +296,8 @@ impl Bundle {
 
 #[cfg(test)]
 mod tests {
+    use super::hub::tests::fake_repo;
     use super::*;
-    use crate::pipeline::hub::tests::fake_repo;
 
     /// Offline options on a tempdir cache: no test touches the network or the environment.
     fn offline(cache: &Path) -> HubOptions {

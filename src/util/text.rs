@@ -1,4 +1,4 @@
-//! Small helpers shared across the library.
+//! Text helpers for messages: typo suggestions and human-readable sizes.
 
 /// Levenshtein distance between two strings (by chars).
 pub fn edit_distance(a: &str, b: &str) -> usize {
@@ -37,15 +37,6 @@ pub fn did_you_mean<'a, I: IntoIterator<Item = &'a str>>(
         .filter(|(d, _)| *d <= limit)
         .min_by_key(|(d, _)| *d)
         .map(|(_, c)| c)
-}
-
-/// Peak resident set size of this process in bytes (`VmHWM` of /proc/self/status; None where
-/// that file does not exist).
-pub fn peak_rss_bytes() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }
 
 /// `1.23 GiB`-style size.
