@@ -39,7 +39,7 @@ pub fn run(g: &GlobalOpts, a: T5Args) -> Result<()> {
         out.dtype(),
         t0.elapsed()
     );
-    candle_core::safetensors::save(&HashMap::from([("last_hidden_state", out)]), &io.output)
+    videovla::util::fs::write_safetensors(&io.output, &HashMap::from([("last_hidden_state", out)]))
         .with_context(|| format!("writing {}", io.output.display()))?;
     Ok(())
 }

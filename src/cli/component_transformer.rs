@@ -63,7 +63,8 @@ fn rope_from(
 }
 
 fn write(out: &std::path::Path, t: HashMap<String, Tensor>) -> Result<()> {
-    candle_core::safetensors::save(&t, out).with_context(|| format!("writing {}", out.display()))
+    videovla::util::fs::write_safetensors(out, &t)
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 pub fn run_transformer(g: &GlobalOpts, a: TransformerArgs) -> Result<()> {

@@ -101,7 +101,7 @@ fn write(io: &ComponentIo, t: HashMap<String, Tensor>) -> Result<()> {
         .into_iter()
         .map(|(k, v)| Ok((k, v.to_device(&candle_core::Device::Cpu)?)))
         .collect::<Result<HashMap<_, _>>>()?;
-    candle_core::safetensors::save(&t, &io.output)
+    videovla::util::fs::write_safetensors(&io.output, &t)
         .with_context(|| format!("writing {}", io.output.display()))
 }
 

@@ -81,10 +81,8 @@ pub fn run(_g: &GlobalOpts, a: ConvertArgs) -> Result<()> {
         .with_context(|| format!("creating {}", a.output.display()))?;
 
     let weights = a.output.join(WEIGHTS_FILE);
-    videovla::util::fs::write_atomic_with(&weights, |tmp| {
-        Ok(candle_core::safetensors::save(&sd.tensors, tmp)?)
-    })
-    .with_context(|| format!("writing {}", weights.display()))?;
+    videovla::util::fs::write_safetensors(&weights, &sd.tensors)
+        .with_context(|| format!("writing {}", weights.display()))?;
     videovla::util::fs::write_atomic(
         &a.output.join(CONFIG_FILE),
         format!("{}\n", cfg.to_json_pretty()).as_bytes(),

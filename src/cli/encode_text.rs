@@ -90,11 +90,14 @@ pub fn run(g: &GlobalOpts, a: EncodeTextArgs) -> Result<()> {
         ),
         ("cache_hits".to_string(), enc.cache_hits.to_string()),
     ]);
-    safetensors::serialize_to_file(
-        [("last_hidden_state", &emb), ("input_ids", &ids)],
-        Some(meta),
-        &a.output,
-    )
-    .map_err(|e| anyhow!("writing {}: {e}", a.output.display()))?;
+    videovla::util::fs::write_atomic_with(&a.output, |tmp| {
+        safetensors::serialize_to_file(
+            [("last_hidden_state", &emb), ("input_ids", &ids)],
+            Some(meta),
+            tmp,
+        )
+        .map_err(|e| videovla::Error::msg(format!("safetensors: {e}")))
+    })
+    .with_context(|| format!("writing {}", a.output.display()))?;
     Ok(())
 }

@@ -8,7 +8,7 @@
 //! leftover temp directories are removed by the next run.
 
 use super::config::TrainConfig;
-use crate::util::fs::{sync_dir, sync_file, write_atomic};
+use crate::util::fs::{sync_dir, sync_file, write_atomic, write_atomic_with, write_safetensors};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -65,8 +65,7 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
     }
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let model = tmp.join(MODEL_FILE);
-    candle_core::safetensors::save(d.model, &model)?;
-    sync_file(&model)?;
+    write_safetensors(&model, d.model)?;
     if std::env::var(PAUSE_ENV)
         .ok()
         .and_then(|s| s.parse::<usize>().ok())
@@ -78,8 +77,7 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
         std::thread::sleep(std::time::Duration::from_secs(600));
     }
     let opt = tmp.join(OPTIMIZER_FILE);
-    d.optimizer.save(&opt)?;
-    sync_file(&opt)?;
+    write_atomic_with(&opt, |p| d.optimizer.save(p))?;
     let files = [
         (crate::bundle::CONFIG_FILE, d.config_json.clone()),
         (

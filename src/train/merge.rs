@@ -224,8 +224,7 @@ pub fn merge_lora_checkpoint(
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let write = || -> Result<()> {
         let model = tmp.join(MERGED_MODEL_FILE);
-        candle_core::safetensors::save(&tensors, &model)?;
-        sync_file(&model)?;
+        crate::util::fs::write_safetensors(&model, &tensors)?;
         let c = tmp.join(CONFIG_FILE);
         let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::msg(e.to_string()))?;
         std::fs::write(&c, text + "\n").map_err(|e| Error::io(&c, e))?;

@@ -26,7 +26,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// it over `path`. On error the temporary file is removed and `path` is left as it was.
 pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let tmp = create_tmp(path)?;
+    let perms = std::fs::metadata(&tmp)
+        .map_err(|e| Error::io(&tmp, e))?
+        .permissions();
     let done = write(&tmp)
+        .and_then(|()| restore_permissions(&tmp, perms))
         .and_then(|()| sync_file(&tmp))
         .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)));
     if let Err(e) = done {
@@ -35,6 +39,26 @@ pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -
     }
     sync_dir(parent_dir(path));
     Ok(())
+}
+
+/// Gives `tmp` back the permissions it was created with: a writer may have replaced it by a file
+/// of its own (safetensors 0.8 writes a `tempfile` with mode 0600 and renames it over the path).
+fn restore_permissions(tmp: &Path, perms: std::fs::Permissions) -> Result<()> {
+    let now = std::fs::metadata(tmp).map_err(|e| Error::io(tmp, e))?;
+    if now.permissions() != perms {
+        std::fs::set_permissions(tmp, perms).map_err(|e| Error::io(tmp, e))?;
+    }
+    Ok(())
+}
+
+/// Writes named tensors as a safetensors file, atomically and with the usual file mode.
+pub fn write_safetensors<K: AsRef<str> + Ord + std::fmt::Display>(
+    path: &Path,
+    tensors: &std::collections::HashMap<K, candle_core::Tensor>,
+) -> Result<()> {
+    write_atomic_with(path, |tmp| {
+        Ok(candle_core::safetensors::save(tensors, tmp)?)
+    })
 }
 
 /// Flushes a written file to disk.
@@ -136,7 +160,12 @@ mod tests {
             )?)
         })
         .unwrap();
+        let direct = dir.path().join("direct.safetensors");
+        let t = candle_core::Tensor::ones(3, candle_core::DType::F32, &candle_core::Device::Cpu)
+            .unwrap();
+        write_safetensors(&direct, &std::collections::HashMap::from([("x", t)])).unwrap();
         assert_eq!(mode(&bytes), mode(&plain));
         assert_eq!(mode(&weights), mode(&plain));
+        assert_eq!(mode(&direct), mode(&plain));
     }
 }

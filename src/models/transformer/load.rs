@@ -558,8 +558,7 @@ pub fn save(dir: &Path, cfg: &TransformerConfig, tensors: &HashMap<String, Tenso
         serde_json::to_string_pretty(&cfg_v).map_err(|e| Error::msg(e.to_string()))?,
     )
     .map_err(|e| Error::io(&p, e))?;
-    candle_core::safetensors::save(tensors, dir.join("model.safetensors"))?;
-    Ok(())
+    crate::util::fs::write_safetensors(&dir.join("model.safetensors"), tensors)
 }
 
 /// `[n_out, n_in]` weights of 1-D linear interpolation as PyTorch `F.interpolate(mode="linear",
