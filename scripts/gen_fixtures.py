@@ -26,7 +26,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 # Group name -> module under scripts/fixtures/. Later components add themselves here.
-GROUPS = ["models", "t5", "scheduler", "sampler_release", "vae", "transformer", "transformer_release", "rlds", "pipeline", "lerobot", "lerobot_video", "lerobot_av1", "video_streams", "lerobot_stats", "augment", "optim", "robot", "train_step"]
+GROUPS = ["models", "t5", "scheduler", "sampler_release", "vae", "transformer", "transformer_sincos", "transformer_release", "rlds", "pipeline", "lerobot", "lerobot_video", "lerobot_av1", "video_streams", "lerobot_stats", "augment", "optim", "robot", "train_step"]
 
 
 def main() -> int:

@@ -464,3 +464,165 @@ fn bench_dit_forward() {
     ts.sort_by(|a, b| a.partial_cmp(b).unwrap());
     println!("videovla {:.3}", ts[1]);
 }
+
+/// A 2B-style model (3D sin-cos positional embedding, no RoPE) at latent grids other than its
+/// config's: diffusers `CogVideoXPatchEmbed` recomputes the table for the input grid, and so do we.
+/// All grids run through one loaded model, in turn and then again (tables cached per grid).
+#[test]
+fn diffusers_sincos_model_at_other_latent_grids() {
+    let dev = Device::Cpu;
+    let m = manifest("transformer_sincos");
+    let dit = load(
+        &fixture("transformer_sincos").join(m["model"].as_str().unwrap()),
+        &LoadOptions::default(),
+        DType::F32,
+        &dev,
+    )
+    .unwrap();
+    let cfg = dit.config();
+    assert!(!cfg.use_rotary_positional_embeddings && !cfg.use_learned_positional_embeddings);
+    let cs = cases("transformer_sincos");
+    assert!(
+        cs.len() >= 4,
+        "expected wide, tall_short, more_frames and native"
+    );
+    for round in 0..2 {
+        for (name, c) in &cs {
+            let io = load_tensors(&fixture("transformer_sincos").join(c["io"].as_str().unwrap()));
+            let (_, f, _, h, w) = io["hidden_states"].dims5().unwrap();
+            let grid: Vec<usize> = c["latent_grid"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap() as usize)
+                .collect();
+            assert_eq!(grid, [f, h, w], "{name}");
+            let out = dit
+                .forward(&DitInputs::new(
+                    &io["hidden_states"],
+                    &io["encoder_hidden_states"],
+                    &io["timestep"],
+                ))
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            let e = rel_l2(&out.video, &io["sample"]);
+            println!("{name} (round {round}): sample rel-L2 {e:.3e}");
+            assert!(e <= TOL, "{name}: rel-L2 {e:.3e} > {TOL}");
+        }
+    }
+}
+
+/// diffusers refuses another resolution for a learned positional embedding (5B I2V); so do we,
+/// saying what the embedding covers and what the input is.
+#[test]
+fn learned_pos_embedding_at_another_resolution_names_expected_and_found() {
+    let dev = Device::Cpu;
+    let c = &manifest("transformer")["cases"]["i2v_learned_s0"];
+    let dit = load(
+        &fixture("transformer").join(c["model"].as_str().unwrap()),
+        &LoadOptions::default(),
+        DType::F32,
+        &dev,
+    )
+    .unwrap();
+    let r = |s: &[usize]| Tensor::randn(0f32, 1.0, s, &dev).unwrap();
+    let (txt, t) = (r(&[1, 16, 24]), Tensor::new(&[5f32], &dev).unwrap());
+    let x = r(&[1, 3, 8, 8, 12]);
+    let e = dit
+        .forward(&DitInputs::new(&x, &txt, &t))
+        .expect_err("learned embeddings cannot change resolution")
+        .to_string();
+    assert!(
+        e.contains("pos_embedding") && e.contains("8x8") && e.contains("8x12"),
+        "{e}"
+    );
+    let x = r(&[1, 4, 8, 8, 8]);
+    let e = dit
+        .forward(&DitInputs::new(&x, &txt, &t))
+        .expect_err("more frames than the learned embedding covers")
+        .to_string();
+    assert!(
+        e.contains("up to 3 frames") && e.contains("4 frames"),
+        "{e}"
+    );
+}
+
+/// One asynchronous-noising training step (`TimestepSync::Async`) through `TrainingObjective::step`
+/// and the pipeline's `DitDenoiser` (which passes the action timestep) on a random tiny model:
+/// finite loss and gradients, including the shared adaLN linear and the action head's.
+#[test]
+fn async_training_step_has_finite_loss_and_grads() {
+    use candle_nn::{Init, VarBuilder, VarMap};
+    use videovla::diffusion::{NoiseSource, TimestepSync, TrainingObjective};
+    use videovla::models::transformer::{
+        expected_shapes, RopeGrid, Transformer, TransformerConfig,
+    };
+    let dev = Device::Cpu;
+    let cfg = TransformerConfig {
+        num_attention_heads: 2,
+        attention_head_dim: 16,
+        in_channels: 8,
+        out_channels: 4,
+        time_embed_dim: 16,
+        text_embed_dim: 12,
+        num_layers: 2,
+        sample_width: 8,
+        sample_height: 8,
+        sample_frames: 9,
+        max_text_seq_length: 5,
+        use_rotary_positional_embeddings: true,
+        use_learned_positional_embeddings: true,
+        num_action_tokens: 6,
+        rope_grid: RopeGrid::Integer,
+        ..Default::default()
+    };
+    let vm = VarMap::new();
+    for (name, shape) in expected_shapes(&cfg) {
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 0.3,
+        };
+        vm.get(shape.as_slice(), &name, init, DType::F32, &dev)
+            .unwrap();
+    }
+    let m = Transformer::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let r = |s: &[usize]| Tensor::randn(0f32, 1.0, s, &dev).unwrap();
+    let (x, img, txt, a) = (
+        r(&[1, 3, 4, 8, 8]),
+        r(&[1, 3, 4, 8, 8]),
+        r(&[1, 5, 12]),
+        r(&[1, 6, 7]),
+    );
+    let ids = Tensor::new(&[7u32], &dev).unwrap();
+    let mut den = videovla::pipeline::DitDenoiser::new(&m, &txt, &img, &ids, None, None).unwrap();
+    let mut obj =
+        TrainingObjective::from_config(&videovla::config::DiffusionSection::default()).unwrap();
+    obj.sync = TimestepSync::Async;
+    let mut noise = NoiseSource::seeded(7);
+    let (l, nb) = obj.step(&mut den, &x, &a, &mut noise).unwrap();
+    assert_ne!(
+        nb.video_timesteps, nb.action_timesteps,
+        "seed 7 draws equal t"
+    );
+    let total = l.total.to_scalar::<f32>().unwrap();
+    assert!(total.is_finite() && total > 0.0, "loss {total}");
+    let g = l.total.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    for name in [
+        "transformer_blocks.0.norm1.linear.weight",
+        "transformer_blocks.1.norm2.linear.weight",
+        "action_norm_out.linear.weight",
+        "time_embedding.linear_1.weight",
+    ] {
+        let gr = g
+            .get(data[name].as_tensor())
+            .unwrap_or_else(|| panic!("no grad for {name}"));
+        let s = gr
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(s.is_finite() && s > 0.0, "{name}: grad |sum| {s}");
+    }
+}

@@ -406,7 +406,7 @@ impl LatentSample {
     /// [`Self::sample_latents_with_noise`] with seeded, device-independent standard normal
     /// noise (the VAE's `gaussian_noise`).
     pub fn sample_latents(&self, seed: u64) -> Result<Tensor> {
-        let noise = crate::models::vae::model::gaussian_noise(self.video_mean.dims(), seed)?;
+        let noise = crate::models::vae::gaussian_noise(self.video_mean.dims(), seed)?;
         self.sample_latents_with_noise(&noise)
     }
 

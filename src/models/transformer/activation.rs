@@ -218,9 +218,9 @@ fn map_half<T: Copy + Send + Sync + Default>(
 }
 
 /// tanh-GELU (`gelu-approximate`): the fused kernel on CPU tensors without gradient tracking
-/// (when [`super::attention::fused_enabled`]), candle's `gelu` otherwise.
+/// (when [`super::fused::fused_enabled`]), candle's `gelu` otherwise.
 pub fn gelu_tanh(x: &Tensor) -> candle_core::Result<Tensor> {
-    let fast = super::attention::fused_enabled()
+    let fast = super::fused::fused_enabled()
         && x.device().is_cpu()
         && !x.track_op()
         && matches!(x.dtype(), DType::F32 | DType::BF16 | DType::F16);

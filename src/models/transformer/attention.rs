@@ -1,6 +1,6 @@
 //! Fused CPU attention for the DiT block (`CogVideoXAttnProcessor2_0` on `[text | video | action]`).
 //!
-//! The candle path (model.rs) splits heads with a transposed copy, runs the QK LayerNorm, slices
+//! The candle path (block.rs) splits heads with a transposed copy, runs the QK LayerNorm, slices
 //! and concatenates around RoPE, materialises `[B, H, chunk, S]` f32 scores, runs a separate
 //! softmax and a second matmul, then transposes back: six full copies of Q/K plus the scores, and
 //! glibc `expf` per score. Here, on CPU tensors that track no gradient:
@@ -16,46 +16,22 @@
 //!   `[B, S, H·hd]` output, then scales each row by 1/Σ. Every query row's keys fit one scratch
 //!   row (S = 17 776 at the 5B size: 64 rows × 71 KB), so the softmax is exact two-pass rather
 //!   than online rescaling across key tiles.
-//! - The causal mode (text and video queries cannot see the action keys, model.rs
-//!   `causal_mask`) is a key limit per query tile instead of an additive −∞ mask:
+//! - The causal mode (text and video queries cannot see the action keys, block.rs
+//!   `CausalMask`) is a key limit per query tile instead of an additive −∞ mask:
 //!   `exp(−∞) = 0`, so skipping those keys is the same softmax.
 //!
 //! Other devices, and tensors that need gradients (training), keep the candle path; [`set_fused`]
 //! (or `VIDEOVLA_FUSED_KERNELS=0`) turns the fused kernels off process-wide, e.g. to compare.
 
 use super::activation::exp_sub_slice;
+pub use super::fused::{fused_enabled, set_fused, FUSED_ENV};
 use super::rope::RopeTables;
 use candle_core::{DType, Device, Storage, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
-use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Query rows per attention work item.
 const QUERY_TILE: usize = 64;
-/// Environment variable that disables the fused kernels when set to `0`.
-pub const FUSED_ENV: &str = "VIDEOVLA_FUSED_KERNELS";
-
-/// 0 = not decided yet (read the environment), 1 = on, 2 = off.
-static FUSED: AtomicU8 = AtomicU8::new(0);
-
-/// Turns the fused CPU kernels (attention, QK-norm/RoPE, GELU) on or off for the process.
-pub fn set_fused(enabled: bool) {
-    FUSED.store(if enabled { 1 } else { 2 }, Ordering::Relaxed);
-}
-
-/// Whether the fused CPU kernels are on (default on; `VIDEOVLA_FUSED_KERNELS=0` turns them off).
-pub fn fused_enabled() -> bool {
-    match FUSED.load(Ordering::Relaxed) {
-        1 => true,
-        2 => false,
-        _ => {
-            let on = !matches!(std::env::var(FUSED_ENV).as_deref(), Ok("0"));
-            set_fused(on);
-            on
-        }
-    }
-}
-
 thread_local! {
     /// Per-thread score tile, reused across tiles and calls (no fresh pages per call).
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };

@@ -2,7 +2,6 @@
 //! action fields. The same struct reads the real diffusers file (its keys are all listed, so an
 //! unknown key is an error rather than silently ignored) and our presets in `configs/`.
 
-use super::lora::LoraConfig;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -384,6 +383,89 @@ impl TransformerConfig {
     }
 }
 
+// ---- LoRA adapters (`model.lora`; the layers are in lora.rs) ----
+
+/// Target names a [`LoraConfig`] accepts: the attention projections and the FFN (`ff` = both
+/// `ff.net.0.proj` and `ff.net.2`).
+pub const LORA_TARGETS: &[&str] = &["to_q", "to_k", "to_v", "to_out", "ff"];
+/// Default targets: diffusers' CogVideoX LoRA script (`target_modules=["to_k", "to_q", "to_v",
+/// "to_out.0"]`).
+pub const DEFAULT_LORA_TARGETS: &[&str] = &["to_q", "to_k", "to_v", "to_out"];
+
+fn default_targets() -> Vec<String> {
+    DEFAULT_LORA_TARGETS.iter().map(|s| s.to_string()).collect()
+}
+
+/// `model.lora`: rank, alpha and target modules of the adapters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoraConfig {
+    /// r: inner dimension of the adapters.
+    pub rank: usize,
+    /// Scale numerator: the update is (alpha / r)·B·A (PEFT `lora_alpha`).
+    pub alpha: f64,
+    /// Subset of [`LORA_TARGETS`].
+    #[serde(default = "default_targets")]
+    pub targets: Vec<String>,
+    /// PEFT `lora_dropout`. Only 0 is accepted: dropout on the adapter input is not implemented
+    /// (diffusers' CogVideoX LoRA recipe uses none).
+    #[serde(default)]
+    pub dropout: f64,
+}
+
+impl LoraConfig {
+    /// alpha / r (PEFT `scaling`, `use_rslora` off).
+    pub fn scale(&self) -> f64 {
+        self.alpha / self.rank as f64
+    }
+
+    /// Whether target `t` (one of [`LORA_TARGETS`]) is adapted.
+    pub fn targets(&self, t: &str) -> bool {
+        self.targets.iter().any(|x| x == t)
+    }
+
+    pub fn validate(&self, prefix: &str) -> Result<()> {
+        if self.rank == 0 || self.rank > 65536 {
+            return Err(Error::field(
+                format!("{prefix}rank"),
+                self.rank,
+                "allowed range 1..=65536",
+            ));
+        }
+        if !(self.alpha.is_finite() && self.alpha > 0.0) {
+            return Err(Error::field(
+                format!("{prefix}alpha"),
+                self.alpha,
+                "a positive number",
+            ));
+        }
+        if self.targets.is_empty() {
+            return Err(Error::field(
+                format!("{prefix}targets"),
+                "[]",
+                format!("a non-empty subset of {LORA_TARGETS:?}"),
+            ));
+        }
+        for t in &self.targets {
+            if !LORA_TARGETS.contains(&t.as_str()) {
+                return Err(Error::field(
+                    format!("{prefix}targets"),
+                    t,
+                    format!("one of {LORA_TARGETS:?}"),
+                ));
+            }
+        }
+        if self.dropout != 0.0 {
+            return Err(Error::field(
+                format!("{prefix}dropout"),
+                self.dropout,
+                "0 (LoRA dropout is not implemented)",
+            ));
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -449,5 +531,34 @@ mod tests {
         };
         let e = c.validate("").unwrap_err().to_string();
         assert!(e.contains("num_layers") && e.contains("1..=1024"), "{e}");
+    }
+
+    fn lora_cfg() -> LoraConfig {
+        LoraConfig {
+            rank: 3,
+            alpha: 6.0,
+            targets: vec!["to_q".into(), "ff".into()],
+            dropout: 0.0,
+        }
+    }
+
+    #[test]
+    fn config_validation_names_the_field() {
+        let mut c = lora_cfg();
+        c.targets.push("to_x".into());
+        let e = c.validate("model.lora.").unwrap_err().to_string();
+        assert!(
+            e.contains("model.lora.targets") && e.contains("to_x"),
+            "{e}"
+        );
+        let mut c = lora_cfg();
+        c.dropout = 0.1;
+        assert!(c.validate("").unwrap_err().to_string().contains("dropout"));
+        let mut c = lora_cfg();
+        c.rank = 0;
+        assert!(c.validate("").unwrap_err().to_string().contains("rank"));
+        let c: LoraConfig = serde_json::from_str(r#"{"rank": 4, "alpha": 4}"#).unwrap();
+        assert_eq!(c.targets, default_targets());
+        assert!(serde_json::from_str::<LoraConfig>(r#"{"rank": 4, "alpha": 4, "r": 1}"#).is_err());
     }
 }

@@ -10,96 +10,16 @@
 //! `transformer_blocks.0.attn1.to_q.lora_A.weight`).
 
 use super::config::TransformerConfig;
+pub use super::config::{LoraConfig, DEFAULT_LORA_TARGETS, LORA_TARGETS};
 use crate::{Error, Result};
 use candle_core::{Module, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
-use serde::{Deserialize, Serialize};
 
-/// Target names a [`LoraConfig`] accepts: the attention projections and the FFN (`ff` = both
-/// `ff.net.0.proj` and `ff.net.2`).
-pub const LORA_TARGETS: &[&str] = &["to_q", "to_k", "to_v", "to_out", "ff"];
-/// Default targets: diffusers' CogVideoX LoRA script (`target_modules=["to_k", "to_q", "to_v",
-/// "to_out.0"]`).
-pub const DEFAULT_LORA_TARGETS: &[&str] = &["to_q", "to_k", "to_v", "to_out"];
 /// Name suffixes of the two adapter matrices (PEFT, adapter name removed).
 pub const LORA_A_SUFFIX: &str = "lora_A.weight";
 pub const LORA_B_SUFFIX: &str = "lora_B.weight";
 /// Prefixes under which diffusers / PEFT LoRA files nest the transformer's keys.
 pub const LORA_FILE_PREFIXES: &[&str] = &["transformer.", "base_model.model."];
-
-fn default_targets() -> Vec<String> {
-    DEFAULT_LORA_TARGETS.iter().map(|s| s.to_string()).collect()
-}
-
-/// `model.lora`: rank, alpha and target modules of the adapters.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LoraConfig {
-    /// r: inner dimension of the adapters.
-    pub rank: usize,
-    /// Scale numerator: the update is (alpha / r)·B·A (PEFT `lora_alpha`).
-    pub alpha: f64,
-    /// Subset of [`LORA_TARGETS`].
-    #[serde(default = "default_targets")]
-    pub targets: Vec<String>,
-    /// PEFT `lora_dropout`. Only 0 is accepted: dropout on the adapter input is not implemented
-    /// (diffusers' CogVideoX LoRA recipe uses none).
-    #[serde(default)]
-    pub dropout: f64,
-}
-
-impl LoraConfig {
-    /// alpha / r (PEFT `scaling`, `use_rslora` off).
-    pub fn scale(&self) -> f64 {
-        self.alpha / self.rank as f64
-    }
-
-    /// Whether target `t` (one of [`LORA_TARGETS`]) is adapted.
-    pub fn targets(&self, t: &str) -> bool {
-        self.targets.iter().any(|x| x == t)
-    }
-
-    pub fn validate(&self, prefix: &str) -> Result<()> {
-        if self.rank == 0 || self.rank > 65536 {
-            return Err(Error::field(
-                format!("{prefix}rank"),
-                self.rank,
-                "allowed range 1..=65536",
-            ));
-        }
-        if !(self.alpha.is_finite() && self.alpha > 0.0) {
-            return Err(Error::field(
-                format!("{prefix}alpha"),
-                self.alpha,
-                "a positive number",
-            ));
-        }
-        if self.targets.is_empty() {
-            return Err(Error::field(
-                format!("{prefix}targets"),
-                "[]",
-                format!("a non-empty subset of {LORA_TARGETS:?}"),
-            ));
-        }
-        for t in &self.targets {
-            if !LORA_TARGETS.contains(&t.as_str()) {
-                return Err(Error::field(
-                    format!("{prefix}targets"),
-                    t,
-                    format!("one of {LORA_TARGETS:?}"),
-                ));
-            }
-        }
-        if self.dropout != 0.0 {
-            return Err(Error::field(
-                format!("{prefix}dropout"),
-                self.dropout,
-                "0 (LoRA dropout is not implemented)",
-            ));
-        }
-        Ok(())
-    }
-}
 
 /// One adapted linear of the model: its module name (our naming), in and out features.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -224,11 +144,6 @@ impl LoraLinear {
     /// The base layer.
     pub fn base(&self) -> &Linear {
         &self.base
-    }
-
-    /// Whether an adapter is attached.
-    pub fn has_adapter(&self) -> bool {
-        self.adapter.is_some()
     }
 }
 
@@ -356,26 +271,6 @@ mod tests {
         let got = l.forward(&x).unwrap();
         let d = crate::test_util::max_abs_diff(&got, &want);
         assert!(d < 1e-4, "{d}");
-    }
-
-    #[test]
-    fn config_validation_names_the_field() {
-        let mut c = cfg();
-        c.targets.push("to_x".into());
-        let e = c.validate("model.lora.").unwrap_err().to_string();
-        assert!(
-            e.contains("model.lora.targets") && e.contains("to_x"),
-            "{e}"
-        );
-        let mut c = cfg();
-        c.dropout = 0.1;
-        assert!(c.validate("").unwrap_err().to_string().contains("dropout"));
-        let mut c = cfg();
-        c.rank = 0;
-        assert!(c.validate("").unwrap_err().to_string().contains("rank"));
-        let c: LoraConfig = serde_json::from_str(r#"{"rank": 4, "alpha": 4}"#).unwrap();
-        assert_eq!(c.targets, default_targets());
-        assert!(serde_json::from_str::<LoraConfig>(r#"{"rank": 4, "alpha": 4, "r": 1}"#).is_err());
     }
 
     fn tiny() -> TransformerConfig {

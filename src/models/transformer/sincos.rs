@@ -2,6 +2,7 @@
 //! via `CogVideoXPatchEmbed._get_positional_embeddings`), computed in f64 as upstream.
 
 use super::config::TransformerConfig;
+use super::grid_cache::Grid;
 use crate::Result;
 use candle_core::{Device, Tensor};
 
@@ -15,18 +16,13 @@ fn sincos_1d(dim: usize, pos: f64, out: &mut Vec<f64>) {
     out.extend(omega.iter().map(|w| (pos * w).cos()));
 }
 
-/// `[1, max_text_seq_length + frames*h*w, D]` (f32) with zero text rows; per video token
-/// `[temporal (D/4) | spatial w (3D/8) | spatial h (3D/8)]`.
-pub fn sincos_pos_embed_3d(
-    cfg: &TransformerConfig,
-    frames: usize,
-    device: &Device,
-) -> Result<Tensor> {
+/// `[1, max_text_seq_length + frames*h*w, D]` (f32) with zero text rows for `grid` = (frames, h,
+/// w) in patches; per video token `[temporal (D/4) | spatial w (3D/8) | spatial h (3D/8)]`.
+/// Positions depend only on the grid, so any grid is exact (diffusers recomputes the table
+/// whenever the input differs from `sample_height/width/frames`).
+pub fn sincos_pos_embed_3d(cfg: &TransformerConfig, grid: Grid, device: &Device) -> Result<Tensor> {
+    let (frames, gh, gw) = grid;
     let d = cfg.inner_dim();
-    let (gh, gw) = (
-        cfg.sample_height / cfg.patch_size,
-        cfg.sample_width / cfg.patch_size,
-    );
     let (ds, dt) = (3 * d / 4, d / 4);
     let l = cfg.max_text_seq_length;
     let mut v: Vec<f64> = vec![0.0; l * d];

@@ -11,15 +11,18 @@
 //!
 //! The CogVideoX VAE has no attention in its mid block; nothing to port there.
 
+pub mod coders;
 pub mod config;
 pub mod conv;
+pub mod distribution;
 pub mod layers;
 pub mod model;
 
+pub use coders::{Decoder3d, Encoder3d};
 pub use config::VaeConfig;
+pub use distribution::{gaussian_noise, DiagonalGaussian};
 pub use layers::ConvCache;
 pub use model::{
-    frame_chunks, from_frame_major, gaussian_noise, to_frame_major, AutoencoderKLCogVideoX,
-    Decoder3d, DiagonalGaussian, Encoder3d, Tiling, VaeParts, LATENT_FRAMES_BATCH,
-    SAMPLE_FRAMES_BATCH,
+    frame_chunks, from_frame_major, to_frame_major, AutoencoderKLCogVideoX, Tiling, VaeParts,
+    LATENT_FRAMES_BATCH, SAMPLE_FRAMES_BATCH,
 };

@@ -1,28 +1,18 @@
-//! `CogVideoXEncoder3D`, `CogVideoXDecoder3D` and `AutoencoderKLCogVideoX` (frame batching with
-//! conv caches, optional spatial tiling) plus `DiagonalGaussianDistribution`.
+//! `AutoencoderKLCogVideoX`: frame batching with conv caches and optional spatial tiling around
+//! the encoder and decoder of `coders.rs`.
 
+use super::coders::{Decoder3d, Encoder3d};
 use super::config::VaeConfig;
-use super::layers::{
-    CausalConv3d, ConvCache, Downsample3d, GroupNorm3d, PointConv, ResnetBlock3d, SlotAlloc,
-    SpatialNorm3d, Upsample3d, ZqMemo,
-};
+use super::distribution::DiagonalGaussian;
+use super::layers::PointConv;
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
-/// Kernel of conv_in / conv_out.
-const IO_KERNEL: usize = 3;
-/// Both mid blocks have two resnets (`CogVideoXMidBlock3D(num_layers=2)`).
-const MID_LAYERS: usize = 2;
-/// Encoder `norm_out` is built with a literal `eps=1e-6` upstream.
-const ENCODER_NORM_OUT_EPS: f64 = 1e-6;
 /// `AutoencoderKLCogVideoX.num_sample_frames_batch_size`.
 pub const SAMPLE_FRAMES_BATCH: usize = 8;
 /// `AutoencoderKLCogVideoX.num_latent_frames_batch_size`.
 pub const LATENT_FRAMES_BATCH: usize = 2;
-/// `DiagonalGaussianDistribution` clamps logvar to this range.
-const LOGVAR_MIN: f64 = -30.0;
-const LOGVAR_MAX: f64 = 20.0;
 /// Upstream tiling overlap defaults (`tile_overlap_factor_height/width`).
 const TILE_OVERLAP_HEIGHT: f64 = 1.0 / 6.0;
 const TILE_OVERLAP_WIDTH: f64 = 1.0 / 5.0;
@@ -46,247 +36,6 @@ pub fn to_frame_major(x: &Tensor) -> candle_core::Result<Tensor> {
 /// Frame-major `[B, T, C, H, W]` -> `[B, C, T, H, W]`.
 pub fn from_frame_major(x: &Tensor) -> candle_core::Result<Tensor> {
     x.permute((0, 2, 1, 3, 4))?.contiguous()
-}
-
-struct DownBlock {
-    resnets: Vec<ResnetBlock3d>,
-    downsampler: Option<Downsample3d>,
-}
-
-/// `CogVideoXEncoder3D`; works on frame-major chunks.
-pub struct Encoder3d {
-    conv_in: CausalConv3d,
-    down_blocks: Vec<DownBlock>,
-    mid: Vec<ResnetBlock3d>,
-    norm_out: GroupNorm3d,
-    conv_out: CausalConv3d,
-    cache_names: Vec<String>,
-}
-
-impl Encoder3d {
-    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let mut alloc = SlotAlloc::default();
-        let ch = &cfg.block_out_channels;
-        let (g, eps) = (cfg.norm_num_groups, cfg.norm_eps);
-        let level = cfg.temporal_compress_level();
-        let conv_in = CausalConv3d::new(
-            cfg.in_channels,
-            ch[0],
-            IO_KERNEL,
-            vb.pp("conv_in"),
-            &mut alloc,
-        )?;
-        let mut down_blocks = Vec::with_capacity(ch.len());
-        let mut out_c = ch[0];
-        for (i, &c) in ch.iter().enumerate() {
-            let in_c = out_c;
-            out_c = c;
-            let vbb = vb.pp("down_blocks").pp(i);
-            let resnets = (0..cfg.layers_per_block)
-                .map(|j| {
-                    let cin = if j == 0 { in_c } else { out_c };
-                    ResnetBlock3d::new(
-                        cin,
-                        out_c,
-                        g,
-                        eps,
-                        None,
-                        vbb.pp("resnets").pp(j),
-                        &mut alloc,
-                    )
-                })
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            let downsampler = if i + 1 < ch.len() {
-                Some(Downsample3d::new(
-                    out_c,
-                    i < level,
-                    vbb.pp("downsamplers").pp(0),
-                )?)
-            } else {
-                None
-            };
-            down_blocks.push(DownBlock {
-                resnets,
-                downsampler,
-            });
-        }
-        let last = *ch.last().expect("validated");
-        let mid = (0..MID_LAYERS)
-            .map(|j| {
-                ResnetBlock3d::new(
-                    last,
-                    last,
-                    g,
-                    eps,
-                    None,
-                    vb.pp("mid_block").pp("resnets").pp(j),
-                    &mut alloc,
-                )
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let norm_out = GroupNorm3d::new(last, g, ENCODER_NORM_OUT_EPS, vb.pp("norm_out"))?;
-        let conv_out = CausalConv3d::new(
-            last,
-            2 * cfg.latent_channels,
-            IO_KERNEL,
-            vb.pp("conv_out"),
-            &mut alloc,
-        )?;
-        Ok(Self {
-            conv_in,
-            down_blocks,
-            mid,
-            norm_out,
-            conv_out,
-            cache_names: alloc.names,
-        })
-    }
-
-    /// An empty cache for the first chunk (upstream `conv_cache=None`).
-    pub fn new_cache(&self) -> ConvCache {
-        ConvCache::new(self.cache_names.len())
-    }
-
-    /// Module path of each cache slot (e.g. `conv_in`, `down_blocks.0.resnets.0.conv1`).
-    pub fn cache_names(&self) -> &[String] {
-        &self.cache_names
-    }
-
-    /// `CogVideoXEncoder3D.forward(sample, conv_cache)`: frame-major `[B, T, C_in, H, W]` ->
-    /// moments `[B, T', 2·latent, H/8, W/8]`; `cache` is read and replaced.
-    pub fn forward(&self, x: &Tensor, cache: &mut ConvCache) -> candle_core::Result<Tensor> {
-        let mut memo = ZqMemo::default();
-        let mut h = self.conv_in.forward(x, cache)?;
-        for block in &self.down_blocks {
-            for r in &block.resnets {
-                h = r.forward(&h, None, cache, &mut memo)?;
-            }
-            if let Some(d) = &block.downsampler {
-                h = d.forward(&h)?;
-            }
-        }
-        for r in &self.mid {
-            h = r.forward(&h, None, cache, &mut memo)?;
-        }
-        let h = self.norm_out.forward_silu(&h)?;
-        self.conv_out.forward(&h, cache)
-    }
-}
-
-struct UpBlock {
-    resnets: Vec<ResnetBlock3d>,
-    upsampler: Option<Upsample3d>,
-}
-
-/// `CogVideoXDecoder3D`; works on frame-major chunks.
-pub struct Decoder3d {
-    conv_in: CausalConv3d,
-    mid: Vec<ResnetBlock3d>,
-    up_blocks: Vec<UpBlock>,
-    norm_out: SpatialNorm3d,
-    conv_out: CausalConv3d,
-    cache_names: Vec<String>,
-}
-
-impl Decoder3d {
-    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let mut alloc = SlotAlloc::default();
-        let rev: Vec<usize> = cfg.block_out_channels.iter().rev().copied().collect();
-        let (g, eps, zc) = (cfg.norm_num_groups, cfg.norm_eps, cfg.latent_channels);
-        let level = cfg.temporal_compress_level();
-        let conv_in = CausalConv3d::new(zc, rev[0], IO_KERNEL, vb.pp("conv_in"), &mut alloc)?;
-        let mid = (0..MID_LAYERS)
-            .map(|j| {
-                ResnetBlock3d::new(
-                    rev[0],
-                    rev[0],
-                    g,
-                    eps,
-                    Some(zc),
-                    vb.pp("mid_block").pp("resnets").pp(j),
-                    &mut alloc,
-                )
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let mut up_blocks = Vec::with_capacity(rev.len());
-        let mut out_c = rev[0];
-        for (i, &c) in rev.iter().enumerate() {
-            let prev = out_c;
-            out_c = c;
-            let vbb = vb.pp("up_blocks").pp(i);
-            // Up blocks have layers_per_block + 1 resnets.
-            let resnets = (0..cfg.layers_per_block + 1)
-                .map(|j| {
-                    let cin = if j == 0 { prev } else { out_c };
-                    ResnetBlock3d::new(
-                        cin,
-                        out_c,
-                        g,
-                        eps,
-                        Some(zc),
-                        vbb.pp("resnets").pp(j),
-                        &mut alloc,
-                    )
-                })
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            let upsampler = if i + 1 < rev.len() {
-                Some(Upsample3d::new(
-                    out_c,
-                    i < level,
-                    vbb.pp("upsamplers").pp(0),
-                )?)
-            } else {
-                None
-            };
-            up_blocks.push(UpBlock { resnets, upsampler });
-        }
-        let last = *rev.last().expect("validated");
-        let norm_out = SpatialNorm3d::new(last, zc, g, vb.pp("norm_out"))?;
-        let conv_out = CausalConv3d::new(
-            last,
-            cfg.out_channels,
-            IO_KERNEL,
-            vb.pp("conv_out"),
-            &mut alloc,
-        )?;
-        Ok(Self {
-            conv_in,
-            mid,
-            up_blocks,
-            norm_out,
-            conv_out,
-            cache_names: alloc.names,
-        })
-    }
-
-    pub fn new_cache(&self) -> ConvCache {
-        ConvCache::new(self.cache_names.len())
-    }
-
-    pub fn cache_names(&self) -> &[String] {
-        &self.cache_names
-    }
-
-    /// `CogVideoXDecoder3D.forward(sample, conv_cache)`: frame-major latent chunk
-    /// `[B, T, latent, h, w]` -> frames `[B, T_out, C_out, 8h, 8w]`; every SpatialNorm3D is
-    /// conditioned on this chunk.
-    pub fn forward(&self, z: &Tensor, cache: &mut ConvCache) -> candle_core::Result<Tensor> {
-        let mut memo = ZqMemo::default();
-        let mut h = self.conv_in.forward(z, cache)?;
-        for r in &self.mid {
-            h = r.forward(&h, Some(z), cache, &mut memo)?;
-        }
-        for block in &self.up_blocks {
-            for r in &block.resnets {
-                h = r.forward(&h, Some(z), cache, &mut memo)?;
-            }
-            if let Some(u) = &block.upsampler {
-                h = u.forward(&h)?;
-            }
-        }
-        let h = self.norm_out.forward(&h, z, &mut memo, true)?;
-        self.conv_out.forward(&h, cache)
-    }
 }
 
 /// Spatial tiling (`enable_tiling`): tiles of the given pixel size overlapping by the given
@@ -360,76 +109,6 @@ impl Tiling {
         }
         Ok(())
     }
-}
-
-/// The posterior of `encode`: `DiagonalGaussianDistribution(moments)` in PyTorch layout
-/// `[B, latent, T', H/8, W/8]`.
-#[derive(Debug, Clone)]
-pub struct DiagonalGaussian {
-    pub mean: Tensor,
-    /// Clamped to [-30, 20] as upstream.
-    pub logvar: Tensor,
-}
-
-impl DiagonalGaussian {
-    /// Splits `[B, 2·latent, ...]` moments along channels into mean and (clamped) logvar.
-    pub fn from_moments(moments: &Tensor) -> candle_core::Result<Self> {
-        let c = moments.dim(1)? / 2;
-        Ok(Self {
-            mean: moments.narrow(1, 0, c)?.contiguous()?,
-            logvar: moments.narrow(1, c, c)?.clamp(LOGVAR_MIN, LOGVAR_MAX)?,
-        })
-    }
-
-    /// `mode()`: the mean.
-    pub fn mode(&self) -> &Tensor {
-        &self.mean
-    }
-
-    /// `exp(0.5 · logvar)`.
-    pub fn std(&self) -> candle_core::Result<Tensor> {
-        (&self.logvar * 0.5)?.exp()
-    }
-
-    /// `mean + std · noise` with caller-provided standard normal noise (e.g. recorded from torch).
-    pub fn sample_with_noise(&self, noise: &Tensor) -> candle_core::Result<Tensor> {
-        let noise = noise
-            .to_dtype(self.mean.dtype())?
-            .to_device(self.mean.device())?;
-        &self.mean + self.std()?.mul(&noise)?
-    }
-
-    /// `sample()` with noise from a seeded, device-independent generator (not torch's stream).
-    pub fn sample(&self, seed: u64) -> candle_core::Result<Tensor> {
-        let noise = gaussian_noise(self.mean.dims(), seed)?;
-        self.sample_with_noise(&noise)
-    }
-}
-
-/// Standard normal f32 noise on the CPU from SplitMix64 + Box–Muller: the same values for a seed
-/// on every device and platform.
-pub fn gaussian_noise(shape: &[usize], seed: u64) -> candle_core::Result<Tensor> {
-    let n: usize = shape.iter().product();
-    let mut state = seed;
-    let mut next = || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        // 53 random bits in (0, 1].
-        ((z >> 11) as f64 + 1.0) / (1u64 << 53) as f64
-    };
-    let mut v = Vec::with_capacity(n + 1);
-    while v.len() < n {
-        let (u1, u2) = (next(), next());
-        let r = (-2.0 * u1.ln()).sqrt();
-        let th = 2.0 * std::f64::consts::PI * u2;
-        v.push((r * th.cos()) as f32);
-        v.push((r * th.sin()) as f32);
-    }
-    v.truncate(n);
-    Tensor::from_vec(v, shape, &Device::Cpu)
 }
 
 /// Which halves of the VAE to build: a policy only encodes observations, so predict/serve/train
@@ -819,22 +498,6 @@ mod tests {
         assert_eq!(frame_chunks(1, 8), vec![(0, 1)]);
         assert_eq!(frame_chunks(9, 8), vec![(0, 9)]);
         assert_eq!(frame_chunks(17, 8), vec![(0, 9), (9, 17)]);
-    }
-
-    #[test]
-    fn noise_is_seeded_and_normal() -> candle_core::Result<()> {
-        let a = gaussian_noise(&[4096], 7)?;
-        let b = gaussian_noise(&[4096], 7)?;
-        let c = gaussian_noise(&[4096], 8)?;
-        assert_eq!(a.to_vec1::<f32>()?, b.to_vec1::<f32>()?);
-        assert_ne!(a.to_vec1::<f32>()?, c.to_vec1::<f32>()?);
-        let mean = a.mean_all()?.to_scalar::<f32>()?;
-        let var = a.sqr()?.mean_all()?.to_scalar::<f32>()?;
-        assert!(
-            mean.abs() < 0.06 && (var - 1.0).abs() < 0.08,
-            "{mean} {var}"
-        );
-        Ok(())
     }
 
     #[test]

@@ -1,0 +1,168 @@
+//! The DiT's normalisation layers (diffusers `models/normalization.py`): an f32 LayerNorm,
+//! `CogVideoXLayerNormZero` (the blocks' adaLN-zero) and `AdaLayerNorm` (the output heads).
+
+use super::config::TransformerConfig;
+use crate::Result;
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+/// LayerNorm computed in f32 (fused kernel at inference, differentiable ops when training).
+#[derive(Debug, Clone)]
+pub struct LayerNorm32 {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm32 {
+    pub fn new(dim: usize, eps: f64, affine: bool, vb: VarBuilder) -> Result<Self> {
+        let (weight, bias) = if affine {
+            (vb.get(dim, "weight")?, vb.get(dim, "bias")?)
+        } else {
+            (
+                Tensor::ones(dim, vb.dtype(), vb.device())?,
+                Tensor::zeros(dim, vb.dtype(), vb.device())?,
+            )
+        };
+        Ok(Self {
+            weight: weight.to_dtype(DType::F32)?,
+            bias: bias.to_dtype(DType::F32)?,
+            eps,
+        })
+    }
+
+    /// Returns f32.
+    pub fn forward_f32(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x.to_dtype(DType::F32)?;
+        let y = if x.track_op() || self.weight.track_op() {
+            candle_nn::ops::layer_norm_slow(&x, &self.weight, &self.bias, self.eps as f32)?
+        } else {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)?
+        };
+        Ok(y)
+    }
+
+    /// Returns `dtype`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_f32(x)?.to_dtype(x.dtype())?)
+    }
+
+    /// (weight, bias, eps), for the fused kernels of `attention.rs`.
+    pub(crate) fn params(&self) -> (&Tensor, &Tensor, f64) {
+        (&self.weight, &self.bias, self.eps)
+    }
+}
+
+pub(crate) fn silu(x: &Tensor) -> Result<Tensor> {
+    Ok(candle_nn::ops::silu(x)?)
+}
+
+/// `x * (1 + scale) + shift` with `[B, D]` modulation broadcast over tokens.
+fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    let scale = (scale.unsqueeze(1)? + 1.0)?;
+    Ok(x.broadcast_mul(&scale)?
+        .broadcast_add(&shift.unsqueeze(1)?)?)
+}
+
+/// One modulated stream of [`LayerNormZero::forward`]: normalised tokens and their gate
+/// (`[B, 1, D]`, or `[B, N + K, D]` per token with an action time embedding).
+pub struct Modulated {
+    pub normed: Tensor,
+    pub gate: Tensor,
+}
+
+/// `CogVideoXLayerNormZero`: SiLU -> Linear(time -> 6D) chunks
+/// `[shift, scale, gate, enc_shift, enc_scale, enc_gate]`; one LayerNorm shared by both streams.
+#[derive(Debug, Clone)]
+pub struct LayerNormZero {
+    linear: Linear,
+    norm: LayerNorm32,
+}
+
+impl LayerNormZero {
+    pub fn new(cfg: &TransformerConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.inner_dim();
+        Ok(Self {
+            linear: candle_nn::linear(cfg.time_embed_dim, 6 * d, vb.pp("linear"))?,
+            norm: LayerNorm32::new(d, cfg.norm_eps, cfg.norm_elementwise_affine, vb.pp("norm"))?,
+        })
+    }
+
+    /// Returns the (hidden, encoder) streams, normalised and modulated, with their gates.
+    ///
+    /// `action` = (action time embedding, video token count) for asynchronous noising: the
+    /// `h` tokens after the first `n` (the action tokens) take shift/scale/gate from the same
+    /// `linear` applied to the action embedding (no new parameters; per-group modulation of the
+    /// "img" stream), and the gate becomes per token `[B, N + K, D]`. None = diffusers
+    /// `CogVideoXLayerNormZero.forward` exactly (one modulation for all `h` tokens).
+    pub fn forward(
+        &self,
+        h: &Tensor,
+        e: &Tensor,
+        temb: &Tensor,
+        action: Option<(&Tensor, usize)>,
+    ) -> Result<(Modulated, Modulated)> {
+        let m = self.linear.forward(&silu(temb)?)?.chunk(6, 1)?;
+        let hidden = match action {
+            None => Modulated {
+                normed: modulate(&self.norm.forward(h)?, &m[0], &m[1])?,
+                gate: m[2].unsqueeze(1)?,
+            },
+            Some((atemb, n)) => {
+                let ma = self.linear.forward(&silu(atemb)?)?.chunk(6, 1)?;
+                let (b, s, d) = h.dims3()?;
+                let k = s - n;
+                // LayerNorm is per token, so normalising once and splitting is exact.
+                let hn = self.norm.forward(h)?;
+                let normed = Tensor::cat(
+                    &[
+                        modulate(&hn.narrow(1, 0, n)?, &m[0], &m[1])?,
+                        modulate(&hn.narrow(1, n, k)?, &ma[0], &ma[1])?,
+                    ],
+                    1,
+                )?;
+                let gate = Tensor::cat(
+                    &[
+                        m[2].unsqueeze(1)?.broadcast_as((b, n, d))?,
+                        ma[2].unsqueeze(1)?.broadcast_as((b, k, d))?,
+                    ],
+                    1,
+                )?;
+                Modulated { normed, gate }
+            }
+        };
+        let encoder = Modulated {
+            normed: modulate(&self.norm.forward(e)?, &m[3], &m[4])?,
+            gate: m[5].unsqueeze(1)?,
+        };
+        Ok((hidden, encoder))
+    }
+}
+
+/// `AdaLayerNorm(chunk_dim=1)`: SiLU -> Linear(time -> 2D) chunks `[shift, scale]`, then the
+/// modulated LayerNorm (`norm_out`, `action_norm_out`).
+#[derive(Debug, Clone)]
+pub struct AdaLayerNorm {
+    linear: Linear,
+    norm: LayerNorm32,
+}
+
+impl AdaLayerNorm {
+    pub fn new(cfg: &TransformerConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.inner_dim();
+        Ok(Self {
+            linear: candle_nn::linear(cfg.time_embed_dim, 2 * d, vb.pp("linear"))?,
+            norm: LayerNorm32::new(
+                d,
+                cfg.final_norm_eps(),
+                cfg.norm_elementwise_affine,
+                vb.pp("norm"),
+            )?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, temb: &Tensor) -> Result<Tensor> {
+        let m = self.linear.forward(&silu(temb)?)?.chunk(2, 1)?;
+        modulate(&self.norm.forward(x)?, &m[0], &m[1])
+    }
+}
