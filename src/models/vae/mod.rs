@@ -7,7 +7,8 @@
 //!   each causal conv's last two input frames across chunks, so memory is bounded by one chunk
 //!   and GroupNorm statistics are per chunk, as upstream.
 //! - Optional spatial tiling ([`Tiling`], upstream `enable_tiling` overlap/blend).
-//! - `scaling_factor` (0.7 for CogVideoX-5B / VideoVLA) is applied by callers, never inside.
+//! - `scaling_factor` (0.7 for CogVideoX-5B / VideoVLA) is applied by callers, never inside
+//!   ([`to_dit_latents`] / [`from_dit_latents`]).
 //!
 //! The CogVideoX VAE has no attention in its mid block; nothing to port there.
 
@@ -15,12 +16,14 @@ pub mod coders;
 pub mod config;
 pub mod conv;
 pub mod distribution;
+pub mod latents;
 pub mod layers;
 pub mod model;
 
 pub use coders::{Decoder3d, Encoder3d};
 pub use config::VaeConfig;
 pub use distribution::{gaussian_noise, DiagonalGaussian};
+pub use latents::{from_dit_latents, to_dit_latents};
 pub use layers::ConvCache;
 pub use model::{
     frame_chunks, from_frame_major, to_frame_major, AutoencoderKLCogVideoX, Tiling, VaeParts,
