@@ -10,10 +10,13 @@ pub type Grid = (usize, usize, usize);
 /// Grids kept at once (a run uses one or two; the oldest is dropped beyond this).
 const MAX_GRIDS: usize = 8;
 
+/// The tables built so far, oldest first.
+type Built<T> = Vec<(Grid, Arc<T>)>;
+
 /// Per-grid cache shared by the clones of one model.
 #[derive(Debug)]
 pub struct PerGrid<T> {
-    built: Arc<Mutex<Vec<(Grid, Arc<T>)>>>,
+    built: Arc<Mutex<Built<T>>>,
 }
 
 impl<T> Clone for PerGrid<T> {
