@@ -3,6 +3,7 @@
 //! `configs/` and are embedded in the binary, so `--config tiny` works from any directory.
 //! Unknown keys are errors; `--set a.b=v` overrides any existing field.
 
+use crate::diffusion::kinds::{BetaSchedule, CfgMode, PredictionType, SamplerKind};
 use crate::models::transformer::TransformerConfig;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -38,11 +39,11 @@ fn default_beta_start() -> f64 {
 fn default_beta_end() -> f64 {
     0.012
 }
-fn default_beta_schedule() -> String {
-    "scaled_linear".into()
+fn default_beta_schedule() -> BetaSchedule {
+    BetaSchedule::ScaledLinear
 }
-fn default_prediction_type() -> String {
-    "v_prediction".into()
+fn default_prediction_type() -> PredictionType {
+    PredictionType::VPrediction
 }
 fn default_true() -> bool {
     true
@@ -50,8 +51,8 @@ fn default_true() -> bool {
 fn default_one() -> f64 {
     1.0
 }
-fn default_sampler() -> String {
-    "dpmpp2m-sde".into()
+fn default_sampler() -> SamplerKind {
+    SamplerKind::DpmPp2mSde
 }
 fn default_steps() -> usize {
     50
@@ -59,8 +60,8 @@ fn default_steps() -> usize {
 fn default_cfg_scale() -> f64 {
     6.0
 }
-fn default_cfg_mode() -> String {
-    "dynamic".into()
+fn default_cfg_mode() -> CfgMode {
+    CfgMode::Dynamic
 }
 fn default_cfg_exp() -> f64 {
     5.0
@@ -122,24 +123,26 @@ pub struct DiffusionSection {
     pub beta_start: f64,
     #[serde(default = "default_beta_end")]
     pub beta_end: f64,
+    /// `scaled_linear` (CogVideoX) or `linear`.
     #[serde(default = "default_beta_schedule")]
-    pub beta_schedule: String,
+    pub beta_schedule: BetaSchedule,
+    /// `v_prediction`, the only one supported (diffusers' `epsilon` and `sample` are refused).
     #[serde(default = "default_prediction_type")]
-    pub prediction_type: String,
+    pub prediction_type: PredictionType,
     #[serde(default = "default_true")]
     pub rescale_betas_zero_snr: bool,
     #[serde(default = "default_one")]
     pub snr_shift_scale: f64,
     /// `ddim` or `dpmpp2m-sde` (the released sampler).
     #[serde(default = "default_sampler")]
-    pub sampler: String,
+    pub sampler: SamplerKind,
     #[serde(default = "default_steps")]
     pub num_inference_steps: usize,
     #[serde(default = "default_cfg_scale")]
     pub cfg_scale: f64,
     /// `dynamic` (released: scale follows the timestep), `constant` or `none`.
     #[serde(default = "default_cfg_mode")]
-    pub cfg: String,
+    pub cfg: CfgMode,
     /// Exponent of the dynamic CFG schedule (5 in the release).
     #[serde(default = "default_cfg_exp")]
     pub cfg_exp: f64,
@@ -165,9 +168,6 @@ pub struct Config {
     #[serde(default)]
     pub diffusion: DiffusionSection,
 }
-
-const SAMPLERS: &[&str] = &["ddim", "dpmpp2m-sde"];
-const CFG_MODES: &[&str] = &["dynamic", "constant", "none"];
 
 impl Config {
     /// Parses a JSON document; `origin` (a path or preset name) goes into errors.
@@ -226,20 +226,6 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         self.model.validate("model.")?;
         let d = &self.diffusion;
-        if !SAMPLERS.contains(&d.sampler.as_str()) {
-            return Err(Error::field(
-                "diffusion.sampler",
-                &d.sampler,
-                format!("one of {SAMPLERS:?}"),
-            ));
-        }
-        if !CFG_MODES.contains(&d.cfg.as_str()) {
-            return Err(Error::field(
-                "diffusion.cfg",
-                &d.cfg,
-                format!("one of {CFG_MODES:?}"),
-            ));
-        }
         if d.num_train_timesteps < 2 || d.num_train_timesteps > 100_000 {
             return Err(Error::field(
                 "diffusion.num_train_timesteps",
@@ -261,17 +247,10 @@ impl Config {
                 "0 < beta_start < beta_end < 1",
             ));
         }
-        if d.beta_schedule != "scaled_linear" && d.beta_schedule != "linear" {
-            return Err(Error::field(
-                "diffusion.beta_schedule",
-                &d.beta_schedule,
-                "\"scaled_linear\" or \"linear\"",
-            ));
-        }
-        if d.prediction_type != "v_prediction" {
+        if d.prediction_type != PredictionType::VPrediction {
             return Err(Error::field(
                 "diffusion.prediction_type",
-                &d.prediction_type,
+                d.prediction_type,
                 "\"v_prediction\"",
             ));
         }
@@ -413,7 +392,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c.model.num_layers, 4);
-        assert_eq!(c.diffusion.sampler, "ddim");
+        assert_eq!(c.diffusion.sampler, SamplerKind::Ddim);
         let e = Config::load("tiny", &["model.num_layerz=4".into()])
             .unwrap_err()
             .to_string();
@@ -446,6 +425,48 @@ mod tests {
         assert!(e.contains("vea"), "{e}");
         let e = Config::load("no-such-preset", &[]).unwrap_err().to_string();
         assert!(e.contains("tiny") && e.contains("videovla-5b"), "{e}");
+    }
+
+    #[test]
+    fn diffusion_names_are_typed_and_unknown_ones_list_the_valid_ones() {
+        let c = Config::load(
+            "tiny",
+            &[
+                "diffusion.cfg=none".into(),
+                "diffusion.beta_schedule=linear".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            (c.diffusion.cfg, c.diffusion.beta_schedule),
+            (CfgMode::None, BetaSchedule::Linear)
+        );
+        // Written back with the same spellings.
+        let j: serde_json::Value = serde_json::from_str(&c.to_json_pretty()).unwrap();
+        assert_eq!(j["diffusion"]["cfg"], "none");
+        assert_eq!(j["diffusion"]["sampler"], "dpmpp2m-sde");
+        assert_eq!(j["diffusion"]["prediction_type"], "v_prediction");
+        let e = Config::load("tiny", &["diffusion.sampler=euler".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("euler") && e.contains("`ddim`") && e.contains("`dpmpp2m-sde`"),
+            "{e}"
+        );
+        let e = Config::from_json_str(
+            r#"{"model": {}, "diffusion": {"beta_schedule": "cosine"}}"#,
+            "test",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("cosine") && e.contains("`scaled_linear`"), "{e}");
+        let e = Config::load("tiny", &["diffusion.prediction_type=epsilon".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("diffusion.prediction_type") && e.contains("v_prediction"),
+            "{e}"
+        );
     }
 
     #[test]

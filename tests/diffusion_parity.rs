@@ -786,3 +786,132 @@ fn dpmpp_end_to_end_with_rust_dit_matches_released_engine() {
         );
     }
 }
+
+// ------------------------------------------------------------------------------------------
+// The configured sampler (typed config -> build_sampler -> the one loop) vs the references
+// ------------------------------------------------------------------------------------------
+
+/// Replays the fixture's model outputs through `build_sampler(config)`; returns the worst
+/// rel-L2 of the final video/actions and of the recorded model inputs.
+fn configured_rollout(
+    d: &DiffusionSection,
+    t: &HashMap<String, Tensor>,
+    noise: Vec<Tensor>,
+    inputs: Vec<Option<(Tensor, Tensor)>>,
+    keys: [&str; 4],
+) -> (f64, usize) {
+    use videovla::diffusion::{build_sampler, SamplerOverrides};
+    let s = build_sampler(d, &SamplerOverrides::default()).unwrap();
+    let n = s.num_steps();
+    let [v, av, out_v, out_a] = keys;
+    let mut model = Replay {
+        v: (0..n)
+            .map(|i| get(t, &format!("steps.{i}.{v}")).clone())
+            .collect(),
+        av: (0..n)
+            .map(|i| get(t, &format!("steps.{i}.{av}")).clone())
+            .collect(),
+        inputs,
+        timesteps: s.plan().unwrap().steps.iter().map(|p| p.timestep).collect(),
+        i: 0,
+        max_input_rel: 0.0,
+    };
+    let shape = SampleShape {
+        video: noise[0].dims().to_vec(),
+        actions: noise[1].dims().to_vec(),
+        device: Device::Cpu,
+    };
+    let mut src = NoiseSource::injected(noise);
+    let out = s.sample(&mut model, &shape, &mut src, false).unwrap();
+    assert_eq!(src.remaining(), 0, "every recorded draw consumed");
+    let worst = rel_l2(&out.video, get(t, out_v))
+        .max(rel_l2(&out.actions, get(t, out_a)))
+        .max(model.max_input_rel);
+    (worst, model.i)
+}
+
+#[test]
+fn configured_ddim_reproduces_the_diffusers_loop_in_both_cfg_modes() {
+    let m = manifest("scheduler");
+    for (mode, cfg) in [
+        ("dynamic", videovla::diffusion::CfgMode::Dynamic),
+        ("none", videovla::diffusion::CfgMode::None),
+    ] {
+        let e = &m["entries"][format!("ddim_loop_{mode}")];
+        assert_eq!(e["cfg"], mode);
+        let t = tensors("scheduler", &format!("ddim_loop_{mode}.safetensors"));
+        let n = e["steps"].as_u64().unwrap() as usize;
+        let d = DiffusionSection {
+            sampler: videovla::diffusion::SamplerKind::Ddim,
+            num_inference_steps: n,
+            cfg,
+            cfg_scale: e["cfg_scale"].as_f64().unwrap(),
+            ..Default::default()
+        };
+        let mut inputs = vec![Some((
+            get(&t, "inputs.latents").clone(),
+            get(&t, "inputs.actions").clone(),
+        ))];
+        for i in 0..n - 1 {
+            inputs.push(Some((
+                get(&t, &format!("steps.{i}.latents")).clone(),
+                get(&t, &format!("steps.{i}.actions")).clone(),
+            )));
+        }
+        let noise = vec![
+            get(&t, "inputs.latents").clone(),
+            get(&t, "inputs.actions").clone(),
+        ];
+        let keys = [
+            "model_v",
+            "model_action_v",
+            "outputs.latents",
+            "outputs.actions",
+        ];
+        let (worst, calls) = configured_rollout(&d, &t, noise, inputs, keys);
+        let tol = e["tolerance_rel_l2"].as_f64().unwrap();
+        eprintln!("configured ddim ({mode}): worst rel-L2 {worst:e}");
+        assert_eq!(calls, n);
+        assert!(worst <= tol, "{mode}: {worst:e} > {tol:e}");
+    }
+}
+
+#[test]
+fn configured_default_sampler_reproduces_the_released_rollout() {
+    let m = manifest("sampler_release");
+    for n in [10usize, 50] {
+        let name = format!("sample_{n}");
+        let e = &m["entries"][&name];
+        let t = tensors("sampler_release", &format!("{name}.safetensors"));
+        // The default diffusion section is the release's sampler; only the step count varies.
+        let d = DiffusionSection {
+            num_inference_steps: n,
+            ..Default::default()
+        };
+        assert_eq!(d.cfg_scale, e["cfg_scale"].as_f64().unwrap());
+        assert_eq!(d.cfg_exp, e["cfg_exp"].as_f64().unwrap());
+        let draws = e["num_draws"].as_u64().unwrap() as usize;
+        let noise: Vec<Tensor> = (0..draws)
+            .map(|k| get(&t, &format!("noise.{k}")).clone())
+            .collect();
+        let inputs = (0..n)
+            .map(|i| {
+                Some((
+                    get(&t, &format!("steps.{i}.x_in")).clone(),
+                    get(&t, &format!("steps.{i}.action_in")).clone(),
+                ))
+            })
+            .collect();
+        let keys = [
+            "model_v",
+            "model_action_v",
+            "outputs.video",
+            "outputs.actions",
+        ];
+        let (worst, calls) = configured_rollout(&d, &t, noise, inputs, keys);
+        let tol = e["tolerance_rel_l2"].as_f64().unwrap();
+        eprintln!("configured dpmpp2m-sde {n} steps: worst rel-L2 {worst:e}");
+        assert_eq!(calls, n);
+        assert!(worst <= tol, "{n} steps: {worst:e} > {tol:e}");
+    }
+}

@@ -63,7 +63,7 @@ impl CheckpointOpts {
 pub struct SamplerOpts {
     /// Sampler: ddim (diffusers CogVideoXDDIMScheduler) or dpmpp2m-sde (the released one).
     #[arg(long)]
-    pub sampler: Option<String>,
+    pub sampler: Option<SamplerKind>,
     /// Denoising steps.
     #[arg(long)]
     pub steps: Option<usize>,
@@ -72,7 +72,7 @@ pub struct SamplerOpts {
     pub cfg_scale: Option<f64>,
     /// Guidance schedule: dynamic (released), constant, or none (one model call per step).
     #[arg(long)]
-    pub cfg: Option<String>,
+    pub cfg: Option<CfgMode>,
     /// DDIM eta (0 = deterministic, as diffusers).
     #[arg(long)]
     pub eta: Option<f64>,
@@ -80,20 +80,14 @@ pub struct SamplerOpts {
 
 impl SamplerOpts {
     pub fn overrides(&self) -> Result<SamplerOverrides> {
-        let sampler = self
-            .sampler
-            .as_deref()
-            .map(str::parse::<SamplerKind>)
-            .transpose()?;
-        let cfg = self.cfg.as_deref().map(str::parse::<CfgMode>).transpose()?;
         if self.steps == Some(0) {
             bail!("--steps must be at least 1");
         }
         Ok(SamplerOverrides {
-            sampler,
+            sampler: self.sampler,
             steps: self.steps,
             cfg_scale: self.cfg_scale,
-            cfg,
+            cfg: self.cfg,
             eta: self.eta,
         })
     }

@@ -153,9 +153,9 @@ pub fn print_result(
                 "seed": a.sample.seed,
                 "robot_id": a.sample.robot_id,
                 "config": {
-                    "sampler": a.sample.sampler.sampler.clone().unwrap_or_else(|| bundle.config.diffusion.sampler.clone()),
+                    "sampler": a.sample.sampler.sampler.unwrap_or(bundle.config.diffusion.sampler),
                     "steps": a.sample.sampler.steps.unwrap_or(bundle.config.diffusion.num_inference_steps),
-                    "cfg": a.sample.sampler.cfg.clone().unwrap_or_else(|| bundle.config.diffusion.cfg.clone()),
+                    "cfg": a.sample.sampler.cfg.unwrap_or(bundle.config.diffusion.cfg),
                     "cfg_scale": a.sample.sampler.cfg_scale.unwrap_or(bundle.config.diffusion.cfg_scale),
                     "model_calls": out.model_calls,
                 },

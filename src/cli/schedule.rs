@@ -27,7 +27,7 @@ pub fn run(_g: &GlobalOpts, a: ScheduleArgs) -> Result<()> {
         let doc = serde_json::json!({
             "sampler": plan.sampler,
             "steps": plan.steps.len(),
-            "cfg": g.mode.as_str(),
+            "cfg": g.mode,
             "cfg_scale": g.scale,
             "cfg_exp": g.exp,
             "timesteps": plan.steps.iter().map(|s| s.timestep).collect::<Vec<_>>(),
@@ -43,7 +43,7 @@ pub fn run(_g: &GlobalOpts, a: ScheduleArgs) -> Result<()> {
         "{} | {} steps | cfg {} (scale {}, exp {})",
         plan.sampler,
         plan.steps.len(),
-        g.mode.as_str(),
+        g.mode,
         g.scale,
         g.exp
     );

@@ -1,17 +1,16 @@
-//! DDIM with v-prediction (diffusers `CogVideoXDDIMScheduler.step` + the `CogVideoXPipeline`
-//! loop), applied to the video latents and the actions with the same coefficients.
+//! DDIM with v-prediction (diffusers `CogVideoXDDIMScheduler.step`), applied to the video
+//! latents and the actions with the same coefficients. Guidance combines v itself, as
+//! `CogVideoXPipeline` combines `noise_pred` before `step`.
 //!
 //! diffusers ignores `eta`; η = 0 (default) reproduces it exactly. η > 0 is an opt-in: the
 //! standard DDIM variance σ = η·√((1−ᾱ_p)/(1−ᾱ_t)·(1−ᾱ_t/ᾱ_p)), one fresh draw per stream and
 //! step (video, then actions).
 
-use super::guidance::{combine, Guidance};
-use super::noise::{NoiseSource, Quantize};
-use super::sampler::{
-    check_prediction, num, Branches, Denoiser, ModelInput, Plan, PlanStep, SampleOutput,
-    SampleShape, Sampler, StepTrace,
-};
+use super::guidance::Guidance;
+use super::kinds::SamplerKind;
+use super::noise::Quantize;
 use super::schedule::NoiseSchedule;
+use super::scheduler::{draw, num, Plan, PlanStep, Scheduler, StepInput, StepOutput};
 use crate::{Error, Result};
 use candle_core::Tensor;
 
@@ -37,7 +36,6 @@ pub struct Ddim {
     schedule: NoiseSchedule,
     timesteps: Vec<usize>,
     guidance: Guidance,
-    eta: f64,
     coeffs: Vec<DdimCoefficients>,
 }
 
@@ -84,7 +82,6 @@ impl Ddim {
             schedule,
             timesteps,
             guidance,
-            eta,
             coeffs,
         })
     }
@@ -101,44 +98,18 @@ impl Ddim {
         &self.schedule
     }
 
-    /// diffusers `step(v, t, x)` for step `i` without noise: (prev_sample, pred_original_sample).
-    pub fn step(&self, i: usize, v: &Tensor, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let c = self
-            .coeffs
+    fn coefficient(&self, i: usize) -> Result<&DdimCoefficients> {
+        self.coeffs
             .get(i)
-            .ok_or_else(|| Error::msg(format!("step {i} out of range 0..{}", self.coeffs.len())))?;
-        // x0 = √ᾱ·x − √(1−ᾱ)·v, written as diffusers does (the v term subtracted).
-        let x0 = (x.affine(c.x0_from_x, 0.0)? - v.affine(-c.x0_from_v, 0.0)?)?;
-        let prev = (x.affine(c.prev_from_x, 0.0)? + x0.affine(c.prev_from_x0, 0.0)?)?;
-        Ok((prev, x0))
+            .ok_or_else(|| Error::msg(format!("step {i} out of range 0..{}", self.coeffs.len())))
     }
 
-    fn guide(&self, v: &Tensor, scale: f64) -> Result<Tensor> {
-        if self.guidance.guided() {
-            combine(v, scale)
-        } else {
-            Ok(v.clone())
-        }
-    }
-}
-
-impl Sampler for Ddim {
-    fn name(&self) -> &'static str {
-        "ddim"
-    }
-
-    fn num_steps(&self) -> usize {
-        self.timesteps.len()
-    }
-
-    fn guidance(&self) -> Guidance {
-        self.guidance
-    }
-
-    fn plan(&self) -> Result<Plan> {
+    /// The per-step table: t, ᾱ_t, ᾱ_prev, the x0 and prev coefficients and σ.
+    pub fn plan(&self) -> Result<Plan> {
         let n = self.timesteps.len();
         let mut steps = Vec::with_capacity(n);
-        for c in &self.coeffs {
+        let mut draws = Vec::with_capacity(n);
+        for (i, c) in self.coeffs.iter().enumerate() {
             let mut m = serde_json::Map::new();
             m.insert("prev_timestep".into(), c.prev_timestep.into());
             m.insert("alpha_cumprod_prev".into(), num(c.alpha_cumprod_prev));
@@ -153,73 +124,74 @@ impl Sampler for Ddim {
                 cfg_scale: self.guidance.scale_at(c.timestep, n)?,
                 coefficients: m,
             });
+            draws.push(2 * Scheduler::draws(self, i).len());
         }
-        let per = if self.eta > 0.0 { 2 } else { 0 };
         Ok(Plan {
-            sampler: "ddim",
+            sampler: SamplerKind::Ddim,
             steps,
-            draws_per_step: vec![per; n],
+            draws_per_step: draws,
         })
     }
 
-    fn sample(
-        &self,
-        model: &mut dyn Denoiser,
-        shape: &SampleShape,
-        noise: &mut NoiseSource,
-        trace: bool,
-    ) -> Result<SampleOutput> {
-        let dev = &shape.device;
-        // diffusers: latents = randn · init_noise_sigma (1.0).
-        let mut x = noise.draw(&shape.video, Quantize::None, dev, "initial video noise")?;
-        let mut ax = noise.draw(&shape.actions, Quantize::None, dev, "initial action noise")?;
-        let n = self.timesteps.len();
-        let guided = self.guidance.guided();
-        let mut steps = Vec::new();
-        for (i, c) in self.coeffs.iter().enumerate() {
-            let t = c.timestep;
-            let p = model.predict_v(&ModelInput {
-                video: &x,
-                actions: &ax,
-                video_timestep: t,
-                action_timestep: t,
-                branches: if guided {
-                    Branches::UncondCond
-                } else {
-                    Branches::Cond
-                },
-            })?;
-            check_prediction(&p, &x, &ax, guided)?;
-            let scale = self.guidance.scale_at(t, n)?;
-            // The pipeline guides v (noise_pred), then steps.
-            let v = self.guide(&p.video, scale)?;
-            let av = self.guide(&p.actions, scale)?;
-            let (mut nx, x0) = self.step(i, &v, &x)?;
-            let (mut nax, ax0) = self.step(i, &av, &ax)?;
-            if c.noise > 0.0 {
-                let z = noise.draw(&shape.video, Quantize::None, dev, "ddim video noise")?;
-                let za = noise.draw(&shape.actions, Quantize::None, dev, "ddim action noise")?;
-                nx = (nx + z.affine(c.noise, 0.0)?)?;
-                nax = (nax + za.affine(c.noise, 0.0)?)?;
-            }
-            x = nx;
-            ax = nax;
-            if trace {
-                steps.push(StepTrace {
-                    step: i,
-                    timestep: t,
-                    cfg_scale: scale,
-                    video: x.clone(),
-                    actions: ax.clone(),
-                    video_x0: x0,
-                    action_x0: ax0,
-                });
-            }
+    /// diffusers `step(v, t, x)` for step `i` without noise: (prev_sample, pred_original_sample).
+    pub fn step(&self, i: usize, v: &Tensor, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let c = self.coefficient(i)?;
+        // x0 = √ᾱ·x − √(1−ᾱ)·v, written as diffusers does (the v term subtracted).
+        let x0 = (x.affine(c.x0_from_x, 0.0)? - v.affine(-c.x0_from_v, 0.0)?)?;
+        let prev = (x.affine(c.prev_from_x, 0.0)? + x0.affine(c.prev_from_x0, 0.0)?)?;
+        Ok((prev, x0))
+    }
+}
+
+/// η > 0 only: one draw per stream where σ > 0 (every step but the last, where ᾱ_prev = 1).
+const ETA_DRAWS: &[[&str; 2]] = &[["ddim video noise", "ddim action noise"]];
+
+impl Scheduler for Ddim {
+    fn kind(&self) -> SamplerKind {
+        SamplerKind::Ddim
+    }
+
+    fn num_steps(&self) -> usize {
+        self.timesteps.len()
+    }
+
+    fn timestep(&self, i: usize) -> usize {
+        self.timesteps[i]
+    }
+
+    fn guidance(&self) -> Guidance {
+        self.guidance
+    }
+
+    /// diffusers: latents = randn · init_noise_sigma (1.0).
+    fn initial_noise(&self) -> [Quantize; 2] {
+        [Quantize::None, Quantize::None]
+    }
+
+    fn draws(&self, i: usize) -> &'static [[&'static str; 2]] {
+        match self.coeffs.get(i) {
+            Some(c) if c.noise > 0.0 => ETA_DRAWS,
+            _ => &[],
         }
-        Ok(SampleOutput {
-            video: x,
-            actions: ax,
-            trace: steps,
+    }
+
+    fn plan(&self) -> Result<Plan> {
+        Ddim::plan(self)
+    }
+
+    fn guidance_operand(&self, _i: usize, v: &Tensor, _x: &Tensor) -> Result<Tensor> {
+        Ok(v.clone())
+    }
+
+    fn step(&self, i: usize, input: StepInput) -> Result<StepOutput> {
+        let (mut prev, x0) = Ddim::step(self, i, input.output, input.sample)?;
+        let c = self.coefficient(i)?;
+        if c.noise > 0.0 {
+            prev = (prev + draw(input.noise, 0, i)?.affine(c.noise, 0.0)?)?;
+        }
+        Ok(StepOutput {
+            prev_sample: prev,
+            pred_original_sample: x0,
         })
     }
 }

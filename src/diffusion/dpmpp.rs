@@ -12,13 +12,11 @@
 //!   action-std, video-2nd, action-2nd; step 0 draws 2, the last none);
 //! - the last step returns the CFG x0 itself; the initial action noise is bf16-quantised.
 
-use super::guidance::{combine, Guidance};
-use super::noise::{NoiseSource, Quantize};
-use super::sampler::{
-    check_prediction, num, Branches, Denoiser, ModelInput, Plan, PlanStep, SampleOutput,
-    SampleShape, Sampler, StepTrace,
-};
+use super::guidance::Guidance;
+use super::kinds::SamplerKind;
+use super::noise::Quantize;
 use super::schedule::NoiseSchedule;
+use super::scheduler::{draw, num, Plan, PlanStep, Scheduler, StepInput, StepOutput};
 use crate::{Error, Result};
 use candle_core::Tensor;
 
@@ -161,53 +159,15 @@ impl DpmPp2mSde {
         &self.denoiser_table
     }
 
-    /// x0 per branch (`VideoScaling`: v·c_out + x·c_skip), then CFG on x0.
-    fn denoise(&self, v: &Tensor, x: &Tensor, s: &DpmStep, scale: f64) -> Result<Tensor> {
-        let guided = self.guidance.guided();
-        let xx = if guided {
-            Tensor::cat(&[x, x], 0)?
-        } else {
-            x.clone()
-        };
-        let d = (v.affine(s.c_out as f64, 0.0)? + xx.affine(s.c_skip as f64, 0.0)?)?;
-        if guided {
-            combine(&d, scale)
-        } else {
-            Ok(d)
-        }
-    }
-}
-
-/// Nearest table entry (first on ties, like torch's argmin on CPU), distances in f32.
-fn snap(table: &[f32], a: f32) -> (usize, f32) {
-    let mut best = (0usize, f32::INFINITY);
-    for (j, &v) in table.iter().enumerate() {
-        let d = (a - v).abs();
-        if d < best.1 {
-            best = (j, d);
-        }
-    }
-    (best.0, table[best.0])
-}
-
-fn opt(v: Option<f32>) -> serde_json::Value {
-    v.map(|x| num(x as f64)).unwrap_or(serde_json::Value::Null)
-}
-
-impl Sampler for DpmPp2mSde {
-    fn name(&self) -> &'static str {
-        "dpmpp2m-sde"
+    fn step_at(&self, i: usize) -> Result<&DpmStep> {
+        self.steps
+            .get(i)
+            .ok_or_else(|| Error::msg(format!("step {i} out of range 0..{}", self.steps.len())))
     }
 
-    fn num_steps(&self) -> usize {
-        self.steps.len()
-    }
-
-    fn guidance(&self) -> Guidance {
-        self.guidance
-    }
-
-    fn plan(&self) -> Result<Plan> {
+    /// The per-step table: t, √ᾱ (current, next, previous), the snap, c_skip/c_out and the
+    /// solver multipliers (omitted on the final x0 step).
+    pub fn plan(&self) -> Result<Plan> {
         let n = self.steps.len();
         let mut out = Vec::with_capacity(n);
         let mut draws = Vec::with_capacity(n);
@@ -234,13 +194,7 @@ impl Sampler for DpmPp2mSde {
                 m.insert("mult4".into(), opt(s.mult4));
                 m.insert("mult_noise".into(), num(s.mult_noise as f64));
             }
-            draws.push(if s.returns_x0 {
-                0
-            } else if i == 0 {
-                2
-            } else {
-                4
-            });
+            draws.push(2 * Scheduler::draws(self, i).len());
             out.push(PlanStep {
                 timestep: s.timestep,
                 alpha_cumprod: (s.alpha as f64).powi(2),
@@ -249,110 +203,108 @@ impl Sampler for DpmPp2mSde {
             });
         }
         Ok(Plan {
-            sampler: "dpmpp2m-sde",
+            sampler: SamplerKind::DpmPp2mSde,
             steps: out,
             draws_per_step: draws,
         })
     }
+}
 
-    fn sample(
-        &self,
-        model: &mut dyn Denoiser,
-        shape: &SampleShape,
-        noise: &mut NoiseSource,
-        trace: bool,
-    ) -> Result<SampleOutput> {
-        let dev = &shape.device;
-        // engine.sample: video randn in f32 (not scaled), actions randn_like(bf16 zeros) -> f32.
-        let mut x = noise.draw(&shape.video, Quantize::None, dev, "initial video noise")?;
-        let mut ax = noise.draw(&shape.actions, Quantize::Bf16, dev, "initial action noise")?;
-        let n = self.steps.len();
-        let guided = self.guidance.guided();
-        let mut old: Option<(Tensor, Tensor)> = None;
-        let mut trace_v = Vec::new();
-        for (i, s) in self.steps.iter().enumerate() {
-            let p = model.predict_v(&ModelInput {
-                video: &x,
-                actions: &ax,
-                video_timestep: s.timestep,
-                action_timestep: s.timestep,
-                branches: if guided {
-                    Branches::UncondCond
-                } else {
-                    Branches::Cond
-                },
-            })?;
-            check_prediction(&p, &x, &ax, guided)?;
-            let scale = self.guidance.scale_at(s.timestep, n)?;
-            let d = self.denoise(&p.video, &x, s, scale)?;
-            let ad = self.denoise(&p.actions, &ax, s, scale)?;
-            if s.returns_x0 {
-                if trace {
-                    trace_v.push(StepTrace {
-                        step: i,
-                        timestep: s.timestep,
-                        cfg_scale: scale,
-                        video: d.clone(),
-                        actions: ad.clone(),
-                        video_x0: d.clone(),
-                        action_x0: ad.clone(),
-                    });
-                }
-                return Ok(SampleOutput {
-                    video: d,
-                    actions: ad,
-                    trace: trace_v,
-                });
-            }
-            let upd = |x: &Tensor, d: &Tensor, z: &Tensor| -> Result<Tensor> {
-                Ok(
-                    ((x.affine(s.mult1 as f64, 0.0)? - d.affine(s.mult2 as f64, 0.0)?)?
-                        + z.affine(s.mult_noise as f64, 0.0)?)?,
-                )
-            };
-            let z = noise.draw(&shape.video, Quantize::None, dev, "video noise (1st order)")?;
-            let za = noise.draw(
-                &shape.actions,
-                Quantize::None,
-                dev,
-                "action noise (1st order)",
-            )?;
-            let (nx, nax) = match (&old, s.mult3, s.mult4) {
-                (Some((od, oad)), Some(m3), Some(m4)) => {
-                    // The first-order update above is computed and discarded by the release; only
-                    // its draws matter.
-                    let dd = (d.affine(m3 as f64, 0.0)? - od.affine(m4 as f64, 0.0)?)?;
-                    let add = (ad.affine(m3 as f64, 0.0)? - oad.affine(m4 as f64, 0.0)?)?;
-                    let z2 =
-                        noise.draw(&shape.video, Quantize::None, dev, "video noise (2nd order)")?;
-                    let za2 = noise.draw(
-                        &shape.actions,
-                        Quantize::None,
-                        dev,
-                        "action noise (2nd order)",
-                    )?;
-                    (upd(&x, &dd, &z2)?, upd(&ax, &add, &za2)?)
-                }
-                _ => (upd(&x, &d, &z)?, upd(&ax, &ad, &za)?),
-            };
-            x = nx;
-            ax = nax;
-            if trace {
-                trace_v.push(StepTrace {
-                    step: i,
-                    timestep: s.timestep,
-                    cfg_scale: scale,
-                    video: x.clone(),
-                    actions: ax.clone(),
-                    video_x0: d.clone(),
-                    action_x0: ad.clone(),
-                });
-            }
-            old = Some((d, ad));
+/// Nearest table entry (first on ties, like torch's argmin on CPU), distances in f32.
+fn snap(table: &[f32], a: f32) -> (usize, f32) {
+    let mut best = (0usize, f32::INFINITY);
+    for (j, &v) in table.iter().enumerate() {
+        let d = (a - v).abs();
+        if d < best.1 {
+            best = (j, d);
         }
-        Err(Error::msg(
-            "dpmpp2m-sde: loop ended without its final x0 step",
-        ))
+    }
+    (best.0, table[best.0])
+}
+
+fn opt(v: Option<f32>) -> serde_json::Value {
+    v.map(|x| num(x as f64)).unwrap_or(serde_json::Value::Null)
+}
+
+/// Step 0 draws the first-order pair; later steps draw it too (computed and discarded by the
+/// release) and then the second-order pair; the last step draws none.
+const FIRST_ORDER: [&str; 2] = ["video noise (1st order)", "action noise (1st order)"];
+const SECOND_ORDER: [&str; 2] = ["video noise (2nd order)", "action noise (2nd order)"];
+const FIRST_STEP_DRAWS: &[[&str; 2]] = &[FIRST_ORDER];
+const MULTISTEP_DRAWS: &[[&str; 2]] = &[FIRST_ORDER, SECOND_ORDER];
+
+impl Scheduler for DpmPp2mSde {
+    fn kind(&self) -> SamplerKind {
+        SamplerKind::DpmPp2mSde
+    }
+
+    fn num_steps(&self) -> usize {
+        self.steps.len()
+    }
+
+    fn timestep(&self, i: usize) -> usize {
+        self.steps[i].timestep
+    }
+
+    fn guidance(&self) -> Guidance {
+        self.guidance
+    }
+
+    /// engine.sample: video randn in f32 (not scaled), actions randn_like(bf16 zeros) -> f32.
+    fn initial_noise(&self) -> [Quantize; 2] {
+        [Quantize::None, Quantize::Bf16]
+    }
+
+    fn draws(&self, i: usize) -> &'static [[&'static str; 2]] {
+        match self.steps.get(i) {
+            Some(s) if s.returns_x0 => &[],
+            Some(_) if i == 0 => FIRST_STEP_DRAWS,
+            Some(_) => MULTISTEP_DRAWS,
+            None => &[],
+        }
+    }
+
+    fn plan(&self) -> Result<Plan> {
+        DpmPp2mSde::plan(self)
+    }
+
+    /// x0 per branch (`DiscreteDenoiser_withact` with `VideoScaling`: v·c_out + x·c_skip); the
+    /// release guides x0.
+    fn guidance_operand(&self, i: usize, v: &Tensor, x: &Tensor) -> Result<Tensor> {
+        let s = self.step_at(i)?;
+        let k = v.dim(0)? / x.dim(0)?.max(1);
+        let xx = if k > 1 {
+            Tensor::cat(&vec![x; k], 0)?
+        } else {
+            x.clone()
+        };
+        Ok((v.affine(s.c_out as f64, 0.0)? + xx.affine(s.c_skip as f64, 0.0)?)?)
+    }
+
+    /// `sampler_step` of the 2M SDE solver on the guided x0 `D`; the last step returns `D`.
+    fn step(&self, i: usize, input: StepInput) -> Result<StepOutput> {
+        let s = self.step_at(i)?;
+        let d = input.output;
+        if s.returns_x0 {
+            return Ok(StepOutput {
+                prev_sample: d.clone(),
+                pred_original_sample: d.clone(),
+            });
+        }
+        let (dd, z) = match (input.prev_x0, s.mult3, s.mult4) {
+            (Some(old), Some(m3), Some(m4)) => (
+                (d.affine(m3 as f64, 0.0)? - old.affine(m4 as f64, 0.0)?)?,
+                draw(input.noise, 1, i)?,
+            ),
+            _ => (d.clone(), draw(input.noise, 0, i)?),
+        };
+        let x = input.sample;
+        let prev = ((x.affine(s.mult1 as f64, 0.0)? - dd.affine(s.mult2 as f64, 0.0)?)?
+            + z.affine(s.mult_noise as f64, 0.0)?)?;
+        Ok(StepOutput {
+            prev_sample: prev,
+            pred_original_sample: d.clone(),
+        })
     }
 }
 
@@ -360,7 +312,7 @@ impl Sampler for DpmPp2mSde {
 mod tests {
     use super::*;
     use crate::config::DiffusionSection;
-    use crate::diffusion::guidance::CfgMode;
+    use crate::diffusion::kinds::CfgMode;
 
     fn sampler(n: usize) -> DpmPp2mSde {
         let s = NoiseSchedule::from_config(&DiffusionSection::default()).unwrap();

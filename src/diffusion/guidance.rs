@@ -1,44 +1,11 @@
-//! Classifier-free guidance: constant, dynamic (scale follows the timestep) or none.
+//! Classifier-free guidance: constant, dynamic (scale follows the timestep) or none. The
+//! denoising loop applies it; the schedulers carry the setting so their plans print its scales.
 
+use super::kinds::CfgMode;
 use crate::{Error, Result};
 use candle_core::Tensor;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum CfgMode {
-    /// `1 + s·(1 − cos(π·((N − t)/N)^exp))/2` — the release's `DynamicCFG` and diffusers'
-    /// `use_dynamic_cfg`, both fed the DDPM timestep t where a step index was meant (quirk kept).
-    Dynamic,
-    Constant,
-    /// One conditional model call per step (half the cost).
-    None,
-}
-
-impl std::str::FromStr for CfgMode {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "dynamic" => Ok(Self::Dynamic),
-            "constant" => Ok(Self::Constant),
-            "none" => Ok(Self::None),
-            o => Err(Error::field(
-                "diffusion.cfg",
-                o,
-                "one of \"dynamic\", \"constant\", \"none\"",
-            )),
-        }
-    }
-}
-
-impl CfgMode {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Self::Dynamic => "dynamic",
-            Self::Constant => "constant",
-            Self::None => "none",
-        }
-    }
-}
-
+/// The guidance setting: mode, base scale and the dynamic schedule's exponent.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Guidance {
     pub mode: CfgMode,

@@ -8,8 +8,8 @@
 //! loss = w_v·mean((x̂0−x0)²/(1−a²)) + w_a·mean((â0−act)²/(1−a²)), averaged over the batch.
 //! All ops are candle tensor ops, so the loss backpropagates.
 
+use super::model::{Branches, Denoiser, ModelInput, Prediction};
 use super::noise::{NoiseSource, Quantize};
-use super::sampler::{Branches, Denoiser, ModelInput, Prediction};
 use super::schedule::{shift_snr, NoiseSchedule};
 use crate::config::DiffusionSection;
 use crate::{Error, Result};

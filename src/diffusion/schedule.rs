@@ -2,33 +2,10 @@
 //! in f64, ᾱ = cumprod(1 − β), SNR shift, zero-terminal-SNR rescale; trailing timesteps; and the
 //! v ↔ x0 ↔ ε conversions of the v-prediction parametrisation.
 
+use super::kinds::{BetaSchedule, PredictionType};
 use crate::config::DiffusionSection;
 use crate::{Error, Result};
 use candle_core::Tensor;
-
-/// How betas are spaced between `beta_start` and `beta_end`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum BetaSchedule {
-    /// `linspace(√start, √end, n, float64)²` (CogVideoX, the release's `make_beta_schedule("linear")`).
-    ScaledLinear,
-    /// `linspace(start, end, n, float32)` (diffusers `linear`).
-    Linear,
-}
-
-impl std::str::FromStr for BetaSchedule {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "scaled_linear" => Ok(Self::ScaledLinear),
-            "linear" => Ok(Self::Linear),
-            o => Err(Error::field(
-                "diffusion.beta_schedule",
-                o,
-                "\"scaled_linear\" or \"linear\"",
-            )),
-        }
-    }
-}
 
 /// `torch.linspace(start, end, steps, dtype=float64)` exactly: the CPU kernel fills the first
 /// half from `start` and the second half from `end` (aten `linspace` kernel).
@@ -156,10 +133,10 @@ impl NoiseSchedule {
 
     /// From the config's diffusion section (v-prediction is the only supported parametrisation).
     pub fn from_config(d: &DiffusionSection) -> Result<Self> {
-        if d.prediction_type != "v_prediction" {
+        if d.prediction_type != PredictionType::VPrediction {
             return Err(Error::field(
                 "diffusion.prediction_type",
-                &d.prediction_type,
+                d.prediction_type,
                 "\"v_prediction\" (VideoVLA and CogVideoX-5B are v-prediction models)",
             ));
         }
@@ -167,7 +144,7 @@ impl NoiseSchedule {
             d.num_train_timesteps,
             d.beta_start,
             d.beta_end,
-            d.beta_schedule.parse()?,
+            d.beta_schedule,
             d.snr_shift_scale,
             d.rescale_betas_zero_snr,
         )
@@ -293,7 +270,7 @@ mod tests {
     #[test]
     fn rejects_other_parametrisations() {
         let d = DiffusionSection {
-            prediction_type: "epsilon".into(),
+            prediction_type: PredictionType::Epsilon,
             ..Default::default()
         };
         assert!(NoiseSchedule::from_config(&d).is_err());

@@ -95,7 +95,7 @@ impl<'a> DitDenoiser<'a> {
         let dt = self.dit.dtype();
         let b = video.dim(0)?;
         let timestep = Tensor::full(t as f32, b, video.device())?;
-        // Async noising (`sample_async`): the action tokens get their own timestep; a shared
+        // Async noising (`denoise_async`): the action tokens get their own timestep; a shared
         // one stays on the released single-timestep path.
         let action_timestep = if action_t != t {
             Some(Tensor::full(action_t as f32, b, video.device())?)
