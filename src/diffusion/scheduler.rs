@@ -85,7 +85,7 @@ pub(crate) fn num(v: f64) -> serde_json::Value {
 }
 
 /// The draw of a stream that step `i` asks for, or an error naming the missing one.
-pub(crate) fn draw<'a>(noise: &'a [Tensor], k: usize, i: usize) -> Result<&'a Tensor> {
+pub(crate) fn draw(noise: &[Tensor], k: usize, i: usize) -> Result<&Tensor> {
     noise.get(k).ok_or_else(|| {
         crate::Error::msg(format!(
             "step {i}: expected at least {} noise draws for the stream, found {}",
