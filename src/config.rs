@@ -251,7 +251,7 @@ impl Config {
             return Err(Error::field(
                 "diffusion.prediction_type",
                 d.prediction_type,
-                "\"v_prediction\"",
+                format!("\"{}\"", PredictionType::VPrediction),
             ));
         }
         if d.snr_shift_scale.is_nan() || d.snr_shift_scale <= 0.0 {

@@ -137,7 +137,10 @@ impl NoiseSchedule {
             return Err(Error::field(
                 "diffusion.prediction_type",
                 d.prediction_type,
-                "\"v_prediction\" (VideoVLA and CogVideoX-5B are v-prediction models)",
+                format!(
+                    "\"{}\" (VideoVLA and CogVideoX-5B are v-prediction models)",
+                    PredictionType::VPrediction
+                ),
             ));
         }
         Self::new(
