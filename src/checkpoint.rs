@@ -91,9 +91,15 @@ pub struct TensorMeta {
 }
 
 impl TensorMeta {
+    /// Elements (saturating: a corrupt header's huge shape reads as `usize::MAX`, never wraps).
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        checked_numel(&self.shape).unwrap_or(usize::MAX)
     }
+}
+
+/// Product of a shape, None on overflow.
+pub fn checked_numel(shape: &[usize]) -> Option<usize> {
+    shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))
 }
 
 /// The result of [`inspect`].
@@ -131,12 +137,8 @@ impl Inspection {
             .iter()
             .filter(|t| !is_buffer(self.format, &t.name))
             .map(TensorMeta::numel)
-            .sum::<usize>()
-            + self
-                .components
-                .iter()
-                .map(|(_, c)| c.num_params())
-                .sum::<usize>()
+            .chain(self.components.iter().map(|(_, c)| c.num_params()))
+            .fold(0, usize::saturating_add)
     }
 
     /// Element count of stored buffers (see [`is_buffer`]).
@@ -145,12 +147,8 @@ impl Inspection {
             .iter()
             .filter(|t| is_buffer(self.format, &t.name))
             .map(TensorMeta::numel)
-            .sum::<usize>()
-            + self
-                .components
-                .iter()
-                .map(|(_, c)| c.num_buffer_elements())
-                .sum::<usize>()
+            .chain(self.components.iter().map(|(_, c)| c.num_buffer_elements()))
+            .fold(0, usize::saturating_add)
     }
 
     /// Element count per dtype.
@@ -257,8 +255,14 @@ pub fn read_safetensors_header(path: &Path) -> Result<Vec<TensorMeta>> {
         if offs.len() != 2 || offs[0] > offs[1] {
             return Err(bad(format!("has invalid data_offsets {offs:?}")));
         }
-        let numel: usize = shape.iter().product();
-        let want = (numel * size) as u64;
+        let Some(want) = checked_numel(&shape)
+            .and_then(|n| n.checked_mul(size))
+            .map(|b| b as u64)
+        else {
+            return Err(bad(format!(
+                "has shape {shape:?}, whose byte size overflows (no file can hold it)"
+            )));
+        };
         if offs[1] - offs[0] != want {
             return Err(bad(format!(
                 "spans {} bytes but shape {shape:?} of {dtype} needs {want}",
@@ -453,32 +457,20 @@ pub fn is_zip(path: &Path) -> Result<bool> {
     }
 }
 
-/// Tensor metadata of a torch zip pickle, looking inside `module`/`state_dict`/`model` when the
-/// top level holds no tensors (SAT saves `{"module": state_dict, ...}`).
-pub fn read_pickle_tensors(path: &Path) -> Result<Vec<TensorMeta>> {
-    let to_meta = |infos: Vec<candle_core::pickle::TensorInfo>| -> Vec<TensorMeta> {
-        let mut v: Vec<_> = infos
-            .into_iter()
-            .map(|i| TensorMeta {
-                name: i.name,
-                dtype: format!("{:?}", i.dtype).to_uppercase(),
-                shape: i.layout.shape().dims().to_vec(),
-            })
-            .collect();
-        v.sort_by(|a, b| a.name.cmp(&b.name));
-        v
-    };
+/// Tensor infos of a torch zip pickle: its top level, or the first of [`PICKLE_STATE_KEYS`]
+/// holding tensors (SAT saves `{"module": state_dict, ...}`).
+fn pickle_infos(path: &Path) -> Result<Vec<candle_core::pickle::TensorInfo>> {
     let wrap = |e: candle_core::Error| {
         Error::checkpoint(path, format!("not a readable torch zip pickle: {e}"))
     };
     let top = candle_core::pickle::read_pth_tensor_info(path, false, None).map_err(wrap)?;
     if !top.is_empty() {
-        return Ok(to_meta(top));
+        return Ok(top);
     }
     for key in PICKLE_STATE_KEYS {
         if let Ok(t) = candle_core::pickle::read_pth_tensor_info(path, false, Some(key)) {
             if !t.is_empty() {
-                return Ok(to_meta(t));
+                return Ok(t);
             }
         }
     }
@@ -486,6 +478,247 @@ pub fn read_pickle_tensors(path: &Path) -> Result<Vec<TensorMeta>> {
         path,
         format!("torch pickle holds no tensors at the top level nor under {PICKLE_STATE_KEYS:?}"),
     ))
+}
+
+/// Tensor metadata of a torch zip pickle (see [`pickle_infos`]), without reading tensor data.
+pub fn read_pickle_tensors(path: &Path) -> Result<Vec<TensorMeta>> {
+    let mut v: Vec<_> = pickle_infos(path)?
+        .into_iter()
+        .map(|i| TensorMeta {
+            name: i.name,
+            dtype: format!("{:?}", i.dtype).to_uppercase(),
+            shape: i.layout.shape().dims().to_vec(),
+        })
+        .collect();
+    v.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(v)
+}
+
+/// Every tensor of a torch zip pickle's state dict (see [`pickle_infos`]). Each storage entry
+/// is read once, front to back, and its CRC-32 compared with the zip directory's as it streams
+/// by, so a corrupted byte is an error, not a silently wrong weight.
+pub fn read_pickle_verified(path: &Path) -> Result<Vec<(String, candle_core::Tensor)>> {
+    let infos = pickle_infos(path)?;
+    let mut by_storage: BTreeMap<&str, Vec<&candle_core::pickle::TensorInfo>> = BTreeMap::new();
+    for i in &infos {
+        by_storage.entry(i.path.as_str()).or_default().push(i);
+    }
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| Error::checkpoint(path, format!("not a readable zip archive: {e}")))?;
+    let mut out = Vec::with_capacity(infos.len());
+    for (storage, tensors) in by_storage {
+        let bytes = read_zip_entry_verified(path, &mut zip, storage)?;
+        for info in tensors {
+            out.push((info.name.clone(), tensor_from_storage(path, info, &bytes)?));
+        }
+    }
+    Ok(out)
+}
+
+/// One zip entry in full, its CRC-32 computed while reading and checked at the end.
+fn read_zip_entry_verified<R: std::io::Read + std::io::Seek>(
+    path: &Path,
+    zip: &mut zip::ZipArchive<R>,
+    name: &str,
+) -> Result<Vec<u8>> {
+    let bad = |why: String| Error::checkpoint(path, format!("zip entry `{name}`: {why}"));
+    let mut entry = zip
+        .by_name(name)
+        .map_err(|e| bad(format!("cannot open: {e}")))?;
+    let (want_crc, size) = (entry.crc32(), entry.size());
+    let mut bytes = Vec::with_capacity(usize::try_from(size).unwrap_or(0).min(1 << 30));
+    let mut hasher = crc32fast::Hasher::new();
+    let mut chunk = vec![0u8; 1 << 20];
+    loop {
+        let n = match entry.read(&mut chunk) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            // The zip reader checks the CRC itself when it reaches the end of an entry.
+            Err(e) if e.to_string().contains("checksum") => {
+                return Err(bad(format!(
+                    "CRC-32 mismatch (stored {want_crc:#010x}; the zip reader says: {e}): the file is corrupt"
+                )))
+            }
+            Err(e) => return Err(bad(format!("unreadable data after {} bytes: {e}", bytes.len()))),
+        };
+        hasher.update(&chunk[..n]);
+        bytes.extend_from_slice(&chunk[..n]);
+    }
+    let got_crc = hasher.finalize();
+    if got_crc != want_crc {
+        return Err(bad(format!(
+            "CRC-32 mismatch over {} bytes (stored {want_crc:#010x}, computed {got_crc:#010x}): the file is corrupt",
+            bytes.len()
+        )));
+    }
+    if bytes.len() as u64 != size {
+        return Err(bad(format!(
+            "holds {} bytes, the zip directory says {size}",
+            bytes.len()
+        )));
+    }
+    Ok(bytes)
+}
+
+/// A tensor from its storage bytes (C- or Fortran-contiguous views, as candle's pickle reader).
+fn tensor_from_storage(
+    path: &Path,
+    info: &candle_core::pickle::TensorInfo,
+    storage: &[u8],
+) -> Result<candle_core::Tensor> {
+    let layout = &info.layout;
+    let dims = layout.shape().dims();
+    let fortran = layout.is_fortran_contiguous() && dims.len() > 1;
+    if !layout.is_contiguous() && !fortran {
+        return Err(Error::checkpoint(
+            path,
+            format!(
+                "tensor `{}` is a non-contiguous view (strides {:?}); save it contiguous",
+                info.name,
+                layout.stride()
+            ),
+        ));
+    }
+    let start = layout.start_offset();
+    let len = checked_numel(dims).and_then(|n| n.checked_mul(info.dtype.size_in_bytes()));
+    let Some(range) = len
+        .and_then(|l| start.checked_add(l))
+        .filter(|&end| end <= storage.len())
+        .map(|end| start..end)
+    else {
+        return Err(Error::checkpoint(
+            path,
+            format!(
+                "tensor `{}` of shape {dims:?} ({:?}) at byte {start} does not fit its {}-byte storage",
+                info.name,
+                info.dtype,
+                storage.len()
+            ),
+        ));
+    };
+    let bytes = &storage[range];
+    if fortran {
+        let rev: Vec<usize> = dims.iter().rev().copied().collect();
+        let t = candle_core::Tensor::from_raw_buffer(bytes, info.dtype, &rev, &Device::Cpu)?;
+        let perm: Vec<usize> = (0..dims.len()).rev().collect();
+        Ok(t.permute(perm)?)
+    } else {
+        Ok(candle_core::Tensor::from_raw_buffer(
+            bytes,
+            info.dtype,
+            dims,
+            &Device::Cpu,
+        )?)
+    }
+}
+
+/// A training run directory (`videovla train --run-dir`: `latest` naming `step-N`, and
+/// `step-N/` bundles), or its `latest` file, resolved to its newest complete step. None when
+/// `path` is not a run directory (a bundle, a SAT directory, a file). A run directory without a
+/// usable step is an error saying what was found.
+pub fn resolve_run_dir(path: &Path) -> Result<Option<PathBuf>> {
+    let (dir, named) = if path.is_file() && path.file_name().is_some_and(|n| n == "latest") {
+        match path.parent() {
+            Some(d) => (d.to_path_buf(), true),
+            None => return Ok(None),
+        }
+    } else if path.is_dir() {
+        (path.to_path_buf(), false)
+    } else {
+        return Ok(None);
+    };
+    let latest = dir.join("latest");
+    let pointer = if latest.is_file() {
+        Some(crate::error::read_to_string(&latest)?.trim().to_string())
+    } else {
+        None
+    };
+    if let Some(it) = &pointer {
+        // A SAT directory's `latest` names an iteration holding mp_rank_00_model_states.pt.
+        if dir.join(it).join("mp_rank_00_model_states.pt").is_file() {
+            return Ok(None);
+        }
+    }
+    let steps = step_dirs(&dir)?;
+    let is_run = !steps.is_empty() || pointer.as_deref().is_some_and(|p| p.starts_with("step-"));
+    if !is_run || (!named && dir.join("config.json").is_file()) {
+        return Ok(None);
+    }
+    if let Some(it) = &pointer {
+        let named_dir = dir.join(it);
+        if complete_step(&named_dir) {
+            return Ok(Some(named_dir));
+        }
+    }
+    if let Some((_, newest)) = steps.iter().rev().find(|(_, p)| complete_step(p)) {
+        tracing::warn!(
+            "{}: `latest` names {}; using the newest complete checkpoint {}",
+            dir.display(),
+            pointer
+                .as_deref()
+                .map_or("nothing".to_string(), |p| format!(
+                    "`{p}`, which is not a complete checkpoint"
+                )),
+            newest.display()
+        );
+        return Ok(Some(newest.clone()));
+    }
+    let found: Vec<String> = steps
+        .iter()
+        .map(|(_, p)| {
+            let name = p
+                .file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+            format!("{name} ({})", describe_dir(p))
+        })
+        .collect();
+    Err(Error::checkpoint(
+        &dir,
+        format!(
+            "a training run directory, but no step holds a complete checkpoint (config.json + model.safetensors): `latest` {}; step directories: {}",
+            pointer.map_or("is missing".to_string(), |p| format!("names `{p}`")),
+            if found.is_empty() { "none".to_string() } else { found.join(", ") }
+        ),
+    ))
+}
+
+/// `step-N` directories of a run, sorted by N.
+fn step_dirs(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let e = e.map_err(|e| Error::io(dir, e))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if let Some(n) = name.strip_prefix("step-").and_then(|s| s.parse().ok()) {
+            if e.path().is_dir() {
+                v.push((n, e.path()));
+            }
+        }
+    }
+    v.sort();
+    Ok(v)
+}
+
+fn complete_step(dir: &Path) -> bool {
+    dir.join("config.json").is_file() && weight_files(dir).is_ok()
+}
+
+/// The entries of a directory, for messages (`config.json, model.safetensors` or `empty`).
+fn describe_dir(dir: &Path) -> String {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    match names.len() {
+        0 => "empty".into(),
+        n if n > 8 => format!("{}, ... ({n} entries)", names[..8].join(", ")),
+        _ => names.join(", "),
+    }
 }
 
 /// Finds the model-states file of a SAT checkpoint directory (`latest` names the iteration).
@@ -497,10 +730,16 @@ pub fn sat_states_file(dir: &Path) -> Result<Option<PathBuf>> {
     let it = crate::error::read_to_string(&latest)?.trim().to_string();
     let p = dir.join(&it).join("mp_rank_00_model_states.pt");
     if !p.is_file() {
+        let there = dir.join(&it);
+        let found = if there.is_dir() {
+            format!("{} holds: {}", there.display(), describe_dir(&there))
+        } else {
+            format!("{} does not exist", there.display())
+        };
         return Err(Error::checkpoint(
             dir,
             format!(
-                "SAT checkpoint: `latest` says `{it}` but {} is missing",
+                "SAT checkpoint: `latest` says `{it}` but {} is missing ({found})",
                 p.display()
             ),
         ));
@@ -512,6 +751,11 @@ pub fn sat_states_file(dir: &Path) -> Result<Option<PathBuf>> {
 pub fn inspect(path: &Path) -> Result<Inspection> {
     if !path.exists() {
         return Err(Error::checkpoint(path, "no such file or directory"));
+    }
+    if let Some(step) = resolve_run_dir(path)? {
+        let mut i = inspect(&step)?;
+        i.path = step;
+        return Ok(i);
     }
     if path.is_file() {
         return inspect_file(path, None);

@@ -166,6 +166,18 @@ pub struct Config {
     pub diffusion: DiffusionSection,
 }
 
+/// Largest latent side (`model.sample_height` / `sample_width`): 8192 pixels at 8x compression.
+pub const MAX_SAMPLE_SIDE: usize = 1024;
+/// Largest pixel-frame count (`model.sample_frames`).
+pub const MAX_SAMPLE_FRAMES: usize = 1025;
+/// Largest video token grid (frames x height x width after patching): the released 5B model
+/// uses 3 328, CogVideoX-5B at 480x720 17 550. Bounds the positional tables and activations a
+/// config can ask for before anything is allocated.
+pub const MAX_VIDEO_TOKENS: usize = 1 << 17;
+/// Largest latent-frame count sampled by a model with RoPE only (no positional table), when its
+/// own config is shorter.
+pub const MAX_LATENT_FRAMES: usize = 64;
+
 const SAMPLERS: &[&str] = &["ddim", "dpmpp2m-sde"];
 const CFG_MODES: &[&str] = &["dynamic", "constant", "none"];
 
@@ -224,6 +236,7 @@ impl Config {
 
     /// Checks every section; the error names the dotted field, the value and the allowed range.
     pub fn validate(&self) -> Result<()> {
+        self.validate_sizes()?;
         self.model.validate("model.")?;
         let d = &self.diffusion;
         if !SAMPLERS.contains(&d.sampler.as_str()) {
@@ -324,6 +337,87 @@ impl Config {
         Ok(())
     }
 
+    /// Sizes that decide allocations, checked (overflow-free) before any model or table is built.
+    fn validate_sizes(&self) -> Result<()> {
+        let m = &self.model;
+        for (name, v, hi) in [
+            ("model.sample_height", m.sample_height, MAX_SAMPLE_SIDE),
+            ("model.sample_width", m.sample_width, MAX_SAMPLE_SIDE),
+            ("model.sample_frames", m.sample_frames, MAX_SAMPLE_FRAMES),
+            ("vae.spatial_compression", self.vae.spatial_compression, 64),
+            ("vae.latent_channels", self.vae.latent_channels, 4096),
+        ] {
+            if v == 0 || v > hi {
+                return Err(Error::field(name, v, format!("allowed range 1..={hi}")));
+            }
+        }
+        if m.patch_size == 0 || m.temporal_compression_ratio == 0 {
+            // Reported with its range by the model section's own check.
+            return Ok(());
+        }
+        let tokens = video_tokens(
+            m.latent_frames(),
+            m.sample_height / m.patch_size,
+            m.sample_width / m.patch_size,
+        );
+        if tokens.is_none_or(|t| t > MAX_VIDEO_TOKENS) {
+            return Err(Error::field(
+                "model.sample_frames x sample_height x sample_width",
+                format!(
+                    "{} latent frames x {} x {} (patch {})",
+                    m.latent_frames(),
+                    m.sample_height,
+                    m.sample_width,
+                    m.patch_size
+                ),
+                format!("at most {MAX_VIDEO_TOKENS} video tokens"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The latent frames sampled for a request of `requested` (None: the config's), checked
+    /// against what the model can take: at least 1 (the observation frame); no more than the
+    /// positional table covers (learned embeddings), else [`MAX_LATENT_FRAMES`] and
+    /// [`MAX_VIDEO_TOKENS`]. An `action_only` model sees the observation frame alone.
+    pub fn sample_latent_frames(&self, requested: Option<usize>) -> Result<usize> {
+        let m = &self.model;
+        let own = m.latent_frames();
+        if m.objective == crate::models::transformer::Objective::ActionOnly {
+            return match requested {
+                None | Some(1) => Ok(1),
+                Some(n) => Err(Error::msg(format!(
+                    "--future-latents {n}: expected 1 or unset: this checkpoint is `objective: action_only` (it predicts no future video)"
+                ))),
+            };
+        }
+        let Some(n) = requested else {
+            return Ok(own);
+        };
+        let (limit, why) = if m.use_learned_positional_embeddings {
+            (own, "the learned positional embedding covers that many")
+        } else {
+            (
+                own.max(MAX_LATENT_FRAMES),
+                "the largest horizon served by a RoPE model",
+            )
+        };
+        if n == 0 || n > limit {
+            return Err(Error::msg(format!(
+                "--future-latents {n}: expected 1..={limit} latent frames including the observation frame ({why}; the config has {own})"
+            )));
+        }
+        let p = m.patch_size.max(1);
+        if video_tokens(n, m.sample_height / p, m.sample_width / p)
+            .is_none_or(|t| t > MAX_VIDEO_TOKENS)
+        {
+            return Err(Error::msg(format!(
+                "--future-latents {n}: expected at most {MAX_VIDEO_TOKENS} video tokens at this resolution"
+            )));
+        }
+        Ok(n)
+    }
+
     /// Observation/prediction resolution in pixels (height, width).
     pub fn image_size(&self) -> (usize, usize) {
         let s = self.vae.spatial_compression;
@@ -333,6 +427,11 @@ impl Config {
     pub fn to_json_pretty(&self) -> String {
         serde_json::to_string_pretty(self).expect("config serializes")
     }
+}
+
+/// frames x height x width, None on overflow.
+fn video_tokens(frames: usize, h: usize, w: usize) -> Option<usize> {
+    frames.checked_mul(h)?.checked_mul(w)
 }
 
 /// Sets `a.b.c=value` in a JSON document; every path component must already exist.
@@ -446,6 +545,58 @@ mod tests {
         assert!(e.contains("vea"), "{e}");
         let e = Config::load("no-such-preset", &[]).unwrap_err().to_string();
         assert!(e.contains("tiny") && e.contains("videovla-5b"), "{e}");
+    }
+
+    #[test]
+    fn sizes_are_bounded_before_allocation() {
+        for (set, field) in [
+            ("model.sample_height=1000000000", "model.sample_height"),
+            ("model.sample_width=2048", "model.sample_width"),
+            ("model.sample_frames=100001", "model.sample_frames"),
+            ("vae.spatial_compression=0", "vae.spatial_compression"),
+        ] {
+            let e = Config::load("tiny", &[set.into()]).unwrap_err().to_string();
+            assert!(
+                e.contains(field) && e.contains("allowed range"),
+                "{set}: {e}"
+            );
+        }
+        let e = Config::load(
+            "tiny",
+            &[
+                "model.sample_height=1024".into(),
+                "model.sample_width=1024".into(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("video tokens"), "{e}");
+        Config::load("videovla-5b", &[]).unwrap();
+    }
+
+    #[test]
+    fn sampled_latent_frames_are_checked() {
+        let c = Config::load("tiny", &[]).unwrap();
+        assert_eq!(c.sample_latent_frames(None).unwrap(), 3);
+        assert_eq!(c.sample_latent_frames(Some(2)).unwrap(), 2);
+        for n in [0, 4, 100_000, usize::MAX] {
+            let e = c.sample_latent_frames(Some(n)).unwrap_err().to_string();
+            assert!(
+                e.contains("--future-latents") && e.contains("1..=3"),
+                "{n}: {e}"
+            );
+        }
+        let rope = Config::load(
+            "tiny",
+            &["model.use_learned_positional_embeddings=false".into()],
+        )
+        .unwrap();
+        assert_eq!(rope.sample_latent_frames(Some(64)).unwrap(), 64);
+        assert!(rope.sample_latent_frames(Some(65)).is_err());
+        let a = Config::load("tiny", &["model.objective=action_only".into()]).unwrap();
+        assert_eq!(a.sample_latent_frames(None).unwrap(), 1);
+        let e = a.sample_latent_frames(Some(3)).unwrap_err().to_string();
+        assert!(e.contains("action_only"), "{e}");
     }
 
     #[test]

@@ -37,6 +37,15 @@ pub enum Error {
     #[error("{}: {reason}", path.display())]
     Checkpoint { path: PathBuf, reason: String },
 
+    /// A stage produced NaN or infinite values (a diverged checkpoint, an overflowing option).
+    #[error("{what}: non-finite values ({found}); refusing to return them")]
+    NonFinite { what: String, found: String },
+
+    /// A data record (TFRecord framing or checksum, protobuf, parquet page) is corrupt; the
+    /// reader can skip it and go on.
+    #[error("{origin}: {reason}")]
+    CorruptData { origin: String, reason: String },
+
     #[error("{0}")]
     Msg(String),
 }
@@ -46,6 +55,12 @@ pub type Result<T> = std::result::Result<T, Error>;
 impl Error {
     pub fn msg(m: impl Into<String>) -> Self {
         Error::Msg(m.into())
+    }
+
+    /// Whether this is corrupt *data* that a reader may skip (`--skip-corrupt`), as opposed to a
+    /// missing file or a bug.
+    pub fn is_corrupt_data(&self) -> bool {
+        matches!(self, Error::CorruptData { .. })
     }
 
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {

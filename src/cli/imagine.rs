@@ -4,14 +4,19 @@
 
 use super::policy_opts::{CheckpointOpts, SampleOpts};
 use super::predict::{
-    actions_out, load_requests, log_peak_rss, predict_options, read_requests, ACTION_NAMES,
+    actions_out, load_requests, log_peak_rss, predict_options, printable, read_requests,
+    ACTION_NAMES,
 };
 use super::GlobalOpts;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use image::RgbImage;
 use std::path::{Path, PathBuf};
+use videovla::models::transformer::Objective;
 use videovla::pipeline::predict;
+
+/// Highest `--fps` the MP4 writer takes.
+const MAX_FPS: f64 = 240.0;
 use videovla::video::{
     contact_sheet, frames_from_tensor, load_frames, save_png, side_by_side, write_mp4, write_pngs,
     ContactSheet,
@@ -54,12 +59,22 @@ fn resize_to(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     }
 }
 
-fn write_compare(out: &Path, imagined: &[RgbImage], real_src: &Path, fps: f64) -> Result<PathBuf> {
+/// The `--compare` frames, read before any work so a bad path fails fast.
+fn read_compare(real_src: &Path) -> Result<Vec<RgbImage>> {
     let real = load_frames(real_src)
         .with_context(|| format!("reading --compare {}", real_src.display()))?;
     if real.is_empty() {
         bail!("--compare {}: no frames", real_src.display());
     }
+    Ok(real)
+}
+
+fn write_compare(
+    out: &Path,
+    imagined: &[RgbImage],
+    real: &[RgbImage],
+    fps: f64,
+) -> Result<PathBuf> {
     let (w, h) = imagined[0].dimensions();
     // Pair frame i of the imagination with frame i of the execution (the last real frame repeats).
     let frames: Vec<RgbImage> = imagined
@@ -76,12 +91,23 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
     if a.every == 0 {
         bail!("--every must be at least 1");
     }
+    // Checked before any work, so a bad option leaves no half-written output directory.
+    if !(a.fps > 0.0 && a.fps <= MAX_FPS) {
+        bail!("--fps {}: expected a frame rate in (0, {MAX_FPS}]", a.fps);
+    }
+    let real = a.compare.as_deref().map(read_compare).transpose()?;
     let pairs = read_requests(
         std::slice::from_ref(&a.image),
         std::slice::from_ref(&a.instruction),
         None,
     )?;
     let bundle = a.checkpoint.open()?;
+    if bundle.config.model.objective == Objective::ActionOnly {
+        bail!(
+            "{} is an `objective: action_only` checkpoint: it predicts actions only, there is no imagined video to decode (use `videovla predict`)",
+            a.checkpoint.checkpoint.display()
+        );
+    }
     let requests = load_requests(&pairs)?;
     let opts = predict_options(g, &a.sample, a.checkpoint.text_cache.clone(), true)?;
     let out = predict(&bundle, &requests, &opts)?;
@@ -103,7 +129,7 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
     let obs_img = RgbImage::from_raw(obs.width as u32, obs.height as u32, obs.data.clone())
         .context("observation buffer")?;
     let obs_img = resize_to(&obs_img, fw, fh);
-    let mut caption = vec![format!("instruction: {}", a.instruction)];
+    let mut caption = vec![format!("instruction: {}", printable(&a.instruction))];
     caption.push(format!(
         "actions ({}):",
         unnorm
@@ -132,8 +158,8 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
     let sheet_path = a.output.join("contact_sheet.png");
     save_png(&sheet, &sheet_path)?;
 
-    let compare = match &a.compare {
-        Some(src) => Some(write_compare(&a.output, &frames, src, a.fps)?),
+    let compare = match &real {
+        Some(real) => Some(write_compare(&a.output, &frames, real, a.fps)?),
         None => None,
     };
     let summary = serde_json::json!({

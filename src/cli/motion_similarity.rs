@@ -2,7 +2,7 @@
 //! imagination–execution motion similarity (`videovla::eval::motion`).
 
 use super::GlobalOpts;
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 use videovla::eval::{motion_similarity, MotionParams};
@@ -35,7 +35,38 @@ pub struct MotionSimilarityArgs {
     pub max_corners: usize,
 }
 
+/// Largest `--size` (working pixels per side; the model sees 256).
+pub const MAX_SIZE: usize = 2048;
+/// Largest `--frames` (the release imagines 49).
+pub const MAX_FRAMES: usize = 1024;
+/// Largest `--frames` x `--size`^2 (working pixels held for tracking, ~4 bytes each).
+const MAX_WORK_PIXELS: usize = 1 << 28;
+
+/// Sizes checked before any video is read, so a typo cannot exhaust memory.
+fn check_sizes(a: &MotionSimilarityArgs) -> Result<()> {
+    if !(32..=MAX_SIZE).contains(&a.size) {
+        bail!("--size {}: expected 32..={MAX_SIZE} working pixels", a.size);
+    }
+    if let Some(f) = a.frames {
+        if !(2..=MAX_FRAMES).contains(&f) {
+            bail!("--frames {f}: expected 2..={MAX_FRAMES}");
+        }
+        if f * a.size * a.size > MAX_WORK_PIXELS {
+            bail!(
+                "--frames {f} at --size {}: {} working pixels, the limit is {MAX_WORK_PIXELS}; lower one of them",
+                a.size,
+                f * a.size * a.size
+            );
+        }
+    }
+    if a.max_corners > 100_000 {
+        bail!("--max-corners {}: expected at most 100000", a.max_corners);
+    }
+    Ok(())
+}
+
 pub fn run(_g: &GlobalOpts, a: MotionSimilarityArgs) -> Result<()> {
+    check_sizes(&a)?;
     let load = |p: &PathBuf, what: &str| {
         videovla::video::load_frames(p)
             .with_context(|| format!("reading the {what} video {}", p.display()))

@@ -89,6 +89,13 @@ impl SamplerOpts {
         if self.steps == Some(0) {
             bail!("--steps must be at least 1");
         }
+        // A NaN/inf guidance scale turns every action into NaN; refuse it before any work.
+        if let Some(s) = self.cfg_scale.filter(|s| !(s.is_finite() && *s >= 0.0)) {
+            bail!("--cfg-scale must be a finite number >= 0, found {s}");
+        }
+        if let Some(e) = self.eta.filter(|e| !e.is_finite()) {
+            bail!("--eta must be a finite number in 0..=1, found {e}");
+        }
         Ok(SamplerOverrides {
             sampler,
             steps: self.steps,

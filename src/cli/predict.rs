@@ -46,8 +46,8 @@ pub fn read_requests(
 ) -> Result<Vec<(PathBuf, String)>> {
     let pairs: Vec<(PathBuf, String)> = match file {
         Some(f) => {
-            let text =
-                std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+            let bytes = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
+            let text = utf8_text(&bytes).with_context(|| f.display().to_string())?;
             let base = f.parent().map(PathBuf::from).unwrap_or_default();
             text.lines()
                 .enumerate()
@@ -55,12 +55,12 @@ pub fn read_requests(
                 .map(|(i, l)| {
                     let v: serde_json::Value = serde_json::from_str(l)
                         .with_context(|| format!("{} line {}: not JSON", f.display(), i + 1))?;
-                    let img = v["image"].as_str().with_context(|| {
-                        format!("{} line {}: missing \"image\"", f.display(), i + 1)
-                    })?;
-                    let ins = v["instruction"].as_str().with_context(|| {
-                        format!("{} line {}: missing \"instruction\"", f.display(), i + 1)
-                    })?;
+                    let field = |k: &str| {
+                        string_field(&v, k)
+                            .with_context(|| format!("{} line {}", f.display(), i + 1))
+                    };
+                    let img = field("image")?;
+                    let ins = field("instruction")?;
                     let p = PathBuf::from(img);
                     Ok((
                         if p.is_absolute() { p } else { base.join(p) },
@@ -91,8 +91,42 @@ pub fn read_requests(
         if ins.trim().is_empty() {
             bail!("the instruction for {} is empty: VideoVLA is conditioned on the instruction; pass one", img.display());
         }
+        videovla::serve::protocol::check_instruction("instruction", ins)
+            .with_context(|| format!("the instruction for {}", img.display()))?;
     }
     Ok(pairs)
+}
+
+/// The text of a file, or an error naming the line and byte offset of the first invalid UTF-8.
+fn utf8_text(bytes: &[u8]) -> Result<&str> {
+    std::str::from_utf8(bytes).map_err(|e| {
+        let at = e.valid_up_to();
+        let line = bytes[..at].iter().filter(|&&b| b == b'\n').count() + 1;
+        anyhow::anyhow!("line {line} (byte offset {at}): not valid UTF-8")
+    })
+}
+
+/// A string field of a request object: "missing" only when absent, else what was found.
+fn string_field<'a>(v: &'a serde_json::Value, key: &str) -> Result<&'a str> {
+    match v.get(key) {
+        None | Some(serde_json::Value::Null) => bail!("missing \"{key}\""),
+        Some(serde_json::Value::String(s)) => Ok(s),
+        Some(other) => bail!("\"{key}\" must be a string, found {other}"),
+    }
+}
+
+/// Text safe to print on a terminal: control characters (ANSI escapes, carriage returns)
+/// are shown escaped instead of acting on the terminal.
+pub fn printable(s: &str) -> String {
+    s.chars()
+        .map(|c| {
+            if c.is_control() {
+                c.escape_default().to_string()
+            } else {
+                c.to_string()
+            }
+        })
+        .collect()
 }
 
 /// Loads the observation images.
@@ -119,6 +153,12 @@ pub fn actions_out(
 ) -> Result<(Chunks, Option<String>)> {
     let raw: Chunks = raw.to_vec3()?;
     let Some(path) = &bundle.norm_stats else {
+        if let Some(k) = key {
+            bail!(
+                "--unnorm-key `{k}`: {} has no norm_stats.json, so the actions cannot be unnormalised (drop --unnorm-key for the raw, normalised actions)",
+                bundle.root.display()
+            );
+        }
         tracing::warn!("checkpoint has no norm_stats.json: printing the raw (normalised) actions");
         return Ok((raw.clone(), None));
     };
@@ -163,7 +203,11 @@ pub fn print_result(
             println!("{}", serde_json::to_string(&v)?);
             continue;
         }
-        println!("{}  \"{}\"", img.display(), ins);
+        println!(
+            "{}  \"{}\"",
+            printable(&img.display().to_string()),
+            printable(ins)
+        );
         let names: Vec<String> = (0..actions[i][0].len())
             .map(|d| {
                 ACTION_NAMES
@@ -232,6 +276,13 @@ pub fn log_peak_rss() {
 pub fn run(g: &GlobalOpts, a: PredictArgs) -> Result<()> {
     let pairs = read_requests(&a.image, &a.instruction, a.requests.as_ref())?;
     let bundle = a.checkpoint.open()?;
+    let k = bundle.config.model.num_action_tokens;
+    if a.execute_first == 0 || a.execute_first > k {
+        bail!(
+            "--execute-first {}: the checkpoint predicts {k} actions per chunk; pass 1..={k}",
+            a.execute_first
+        );
+    }
     let requests = load_requests(&pairs)?;
     let opts = predict_options(g, &a.sample, a.checkpoint.text_cache.clone(), false)?;
     let out = predict(&bundle, &requests, &opts)?;

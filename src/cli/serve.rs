@@ -9,7 +9,7 @@ use super::GlobalOpts;
 use anyhow::{Context, Result};
 use axum::body::Bytes;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{DefaultBodyLimit, State};
+use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -17,6 +17,7 @@ use axum::Router;
 use clap::Args;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 use videovla::serve::closed_loop::COGACT_ENSEMBLE_ALPHA;
 use videovla::serve::robot::{Robot, RobotConfig, StickyStyle};
 use videovla::serve::{
@@ -52,6 +53,13 @@ pub struct ServeArgs {
     /// Requests waiting for the inference thread before new ones wait to be queued.
     #[arg(long, default_value_t = 64)]
     pub queue: usize,
+    /// Seconds a client has to send a request's headers; also how long an idle keep-alive
+    /// connection stays open.
+    #[arg(long, default_value_t = 30)]
+    pub header_timeout: u64,
+    /// Seconds a client has to send a `POST /act` body once its headers are in.
+    #[arg(long, default_value_t = 60)]
+    pub body_timeout: u64,
     #[command(flatten)]
     pub closed_loop: ClosedLoopOpts,
 }
@@ -128,6 +136,7 @@ struct AppState {
     worker: PolicyWorker,
     metadata: Bytes,
     max_bytes: usize,
+    body_timeout: Duration,
     closed_loop: ClosedLoopConfig,
     /// `POST /act` sessions by name, with a use counter for eviction.
     sessions: Mutex<HashMap<String, (u64, Session)>>,
@@ -135,6 +144,13 @@ struct AppState {
 }
 
 pub fn run(g: &GlobalOpts, a: ServeArgs) -> Result<()> {
+    if a.header_timeout == 0 || a.body_timeout == 0 {
+        anyhow::bail!(
+            "--header-timeout and --body-timeout must be at least 1 second (found {} and {})",
+            a.header_timeout,
+            a.body_timeout
+        );
+    }
     let bundle = a.checkpoint.open()?;
     let opts = predict_options(g, &a.sample, a.checkpoint.text_cache.clone(), false)?;
     let unnorm = a.unnorm_key.clone();
@@ -152,6 +168,7 @@ pub fn run(g: &GlobalOpts, a: ServeArgs) -> Result<()> {
         metadata: Bytes::from(protocol::encode_metadata(&meta)),
         worker,
         max_bytes,
+        body_timeout: Duration::from_secs(a.body_timeout),
         closed_loop,
         sessions: Mutex::new(HashMap::new()),
         tick: Default::default(),
@@ -176,13 +193,52 @@ pub fn run(g: &GlobalOpts, a: ServeArgs) -> Result<()> {
         );
         use std::io::Write as _;
         std::io::stdout().flush()?;
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async {
-                let _ = tokio::signal::ctrl_c().await;
-            })
-            .await
-            .context("serving")
+        accept_loop(listener, app, Duration::from_secs(a.header_timeout)).await
     })
+}
+
+/// Serves connections until Ctrl-C, each over hyper's HTTP/1 (with upgrades, for the
+/// websocket) with a header-read timeout: a client that sends no (or half a) request head
+/// within `header_timeout`, or idles that long between keep-alive requests, is disconnected.
+async fn accept_loop(
+    listener: tokio::net::TcpListener,
+    app: Router,
+    header_timeout: Duration,
+) -> Result<()> {
+    use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+    use hyper_util::server::conn::auto::Builder;
+    use hyper_util::service::TowerToHyperService;
+    let mut builder = Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(header_timeout);
+    let builder = Arc::new(builder);
+    let mut stop = std::pin::pin!(tokio::signal::ctrl_c());
+    loop {
+        let (stream, peer) = tokio::select! {
+            r = listener.accept() => match r {
+                Ok(c) => c,
+                Err(e) => {
+                    // Out of file descriptors and the like: back off, keep serving.
+                    tracing::warn!("accept failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = &mut stop => return Ok(()),
+        };
+        let service = TowerToHyperService::new(app.clone());
+        let builder = builder.clone();
+        tokio::spawn(async move {
+            if let Err(e) = builder
+                .serve_connection_with_upgrades(TokioIo::new(stream), service)
+                .await
+            {
+                tracing::debug!("connection {peer}: {e}");
+            }
+        });
+    }
 }
 
 async fn ws_handler(ws: WebSocketUpgrade, State(st): State<Arc<AppState>>) -> Response {
@@ -303,7 +359,46 @@ impl AppState {
     }
 }
 
-async fn act_handler(State(st): State<Arc<AppState>>, body: Bytes) -> Response {
+/// The `POST /act` body, refused up front when its declared length is over the limit and cut
+/// off when it does not arrive within the body timeout.
+async fn read_body(st: &AppState, req: Request) -> Result<Bytes, Response> {
+    let err = |status: StatusCode, msg: String| json(status, serde_json::json!({ "error": msg }));
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if let Some(n) = declared.filter(|&n| n > st.max_bytes as u64) {
+        return Err(err(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!(
+                "body of {n} bytes is over the {} byte limit (--max-message-mib)",
+                st.max_bytes
+            ),
+        ));
+    }
+    let body = axum::body::to_bytes(req.into_body(), st.max_bytes);
+    match tokio::time::timeout(st.body_timeout, body).await {
+        Ok(Ok(b)) => Ok(b),
+        Ok(Err(e)) => Err(err(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("cannot read the body (limit {} bytes): {e}", st.max_bytes),
+        )),
+        Err(_) => Err(err(
+            StatusCode::REQUEST_TIMEOUT,
+            format!(
+                "the body did not arrive within {} s",
+                st.body_timeout.as_secs()
+            ),
+        )),
+    }
+}
+
+async fn act_handler(State(st): State<Arc<AppState>>, req: Request) -> Response {
+    let body = match read_body(&st, req).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
     let (req, keys) = match protocol::parse_act_step(&body) {
         Ok(r) => r,
         Err(e) => {

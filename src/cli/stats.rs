@@ -44,7 +44,8 @@ pub struct StatsArgs {
     /// rotation-first [rpy, xyz, gripper] (as the paper writes it).
     #[arg(long, value_enum, default_value = "translation-first")]
     pub action_order: OrderArg,
-    /// Skip corrupt TFRecords (logged with shard and offset) instead of failing.
+    /// Skip corrupt records (bad TFRecord framing or CRC, undecodable protobuf or parquet;
+    /// logged with file and offset) instead of failing.
     #[arg(long)]
     pub skip_corrupt: bool,
     /// Only the first N episodes.
@@ -53,6 +54,12 @@ pub struct StatsArgs {
 }
 
 pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
+    anyhow::ensure!(
+        !a.output.is_dir(),
+        "--output {} is a directory; name the file to write, e.g. {}",
+        a.output.display(),
+        a.output.join("norm_stats.json").display()
+    );
     let registry = match &a.registry {
         Some(p) => Registry::with_file(p)?,
         None => Registry::builtin(),
@@ -82,7 +89,15 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
     let mut episodes = Vec::with_capacity(n);
     let mut proprio: Vec<ProprioRows> = Vec::new();
     for i in 0..n {
-        let (raw, std) = ds.episode_with(i, Frames::None)?;
+        let (raw, std) = match ds.episode_with(i, Frames::None) {
+            Ok(e) => e,
+            Err(e) if a.skip_corrupt && e.is_corrupt_data() => {
+                tracing::warn!("skipping episode {i}: {e}");
+                bar.inc(1);
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
         if let Some(rows) = ds.proprio(i, &raw, &std)? {
             if let Some(first) = proprio.first().map(|r| r.dim) {
                 anyhow::ensure!(

@@ -75,9 +75,51 @@ fn decode_ppm(bytes: &[u8]) -> Result<Rgb8> {
     })
 }
 
+/// Refuses a JPEG that stops before its end-of-image marker. Decoders fill the missing scan
+/// with grey and report success; a truncated PNG fails on its CRC, a truncated JPEG must be
+/// caught here. Walks the marker segments to the first start-of-scan, then looks for EOI
+/// (`FF D9`) after it (entropy-coded data cannot contain it: `FF` is stuffed as `FF 00`).
+pub fn check_jpeg_complete(bytes: &[u8]) -> Result<()> {
+    let truncated =
+        |why: &str| Error::msg(format!("truncated JPEG of {} bytes: {why}", bytes.len()));
+    if bytes.len() < 4 || bytes[..2] != [0xFF, 0xD8] {
+        return Err(truncated("no start-of-image marker"));
+    }
+    let mut at = 2usize;
+    loop {
+        // Markers may be padded with extra FF bytes.
+        while bytes.get(at) == Some(&0xFF) && bytes.get(at + 1) == Some(&0xFF) {
+            at += 1;
+        }
+        let (Some(&0xFF), Some(&marker)) = (bytes.get(at), bytes.get(at + 1)) else {
+            return Err(truncated("it ends inside its headers"));
+        };
+        if marker == 0xD9 {
+            return Err(truncated("end-of-image before any scan"));
+        }
+        let len = match bytes.get(at + 2..at + 4) {
+            Some(l) => usize::from(u16::from_be_bytes([l[0], l[1]])),
+            None => return Err(truncated("it ends inside its headers")),
+        };
+        at += 2 + len;
+        if marker == 0xDA {
+            break;
+        }
+    }
+    let scan = bytes.get(at..).unwrap_or_default();
+    if scan.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        Ok(())
+    } else {
+        Err(truncated(
+            "the scan data stops before the end-of-image marker",
+        ))
+    }
+}
+
 /// JPEG via `jpeg-decoder` (libjpeg-style h2v2 fancy upsampling, as TF's `decode_jpeg`).
 fn decode_jpeg(bytes: &[u8]) -> Result<Rgb8> {
     use jpeg_decoder::PixelFormat;
+    check_jpeg_complete(bytes)?;
     let mut d = jpeg_decoder::Decoder::new(bytes);
     let px = d
         .decode()
@@ -210,6 +252,25 @@ mod tests {
         assert_eq!(cover_size(256, 320, 256, 256), (256, 320));
         assert_eq!(cover_size(480, 640, 256, 256), (256, 341));
         assert_eq!(cover_size(640, 480, 256, 256), (341, 256));
+    }
+
+    #[test]
+    fn truncated_jpegs_are_refused() {
+        let img =
+            image::RgbImage::from_fn(32, 24, |x, y| image::Rgb([x as u8 * 8, y as u8 * 10, 99]));
+        let mut jpg = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        check_jpeg_complete(&jpg).unwrap();
+        let d = decode_rgb(&jpg).unwrap();
+        assert_eq!((d.width, d.height), (32, 24));
+        for cut in [jpg.len() - 2, jpg.len() / 2, 100] {
+            let e = decode_rgb(&jpg[..cut]).unwrap_err().to_string();
+            assert!(e.contains("truncated JPEG"), "cut at {cut}: {e}");
+        }
     }
 
     #[test]

@@ -82,7 +82,11 @@ fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
 /// reader's projection leaves them undecoded and unread (PNG bytes of image features).
 fn read_batches_except(path: &Path, skip: &dyn Fn(&str) -> bool) -> Result<Vec<RecordBatch>> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let perr = |e: &dyn std::fmt::Display| Error::msg(format!("{}: parquet: {e}", path.display()));
+    // An undecodable parquet file is corrupt data (`--skip-corrupt` may skip its episodes).
+    let perr = |e: &dyn std::fmt::Display| Error::CorruptData {
+        origin: path.display().to_string(),
+        reason: format!("parquet: {e}"),
+    };
     let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| perr(&e))?;
     // Arrow top-level field i is parquet root column i.
     let keep: Vec<usize> = builder

@@ -277,6 +277,15 @@ fn decode_feature(f: &FlatFeature, v: Feature, what: &str) -> Result<Values> {
     }
 }
 
+/// A record whose CRC held but whose bytes are no `tf.train.Example`: corrupt data that
+/// `--skip-corrupt` may skip.
+fn corrupt_proto(origin: &str, e: Error) -> Error {
+    Error::CorruptData {
+        origin: origin.to_string(),
+        reason: format!("not a valid tf.train.Example protobuf: {e}"),
+    }
+}
+
 /// Decodes one episode Example with the dataset's features.
 pub fn decode_episode(features: &[FlatFeature], mut ex: Example, origin: &str) -> Result<Episode> {
     let mut steps = BTreeMap::new();
@@ -528,7 +537,7 @@ impl RldsDataset {
         let path = &self.shards[si];
         let data = read_record_at(path, pos, self.opts.verify_crc)?;
         let origin = format!("{} @ byte {}", path.display(), pos.offset);
-        let ex = parse_example(&data).map_err(|e| Error::msg(format!("{origin}: {e}")))?;
+        let ex = parse_example(&data).map_err(|e| corrupt_proto(&origin, e))?;
         decode_episode(&self.features, ex, &origin)
     }
 
@@ -542,8 +551,7 @@ impl RldsDataset {
                     let next = r.next_record().transpose()?;
                     Some(next.and_then(|(pos, data)| {
                         let origin = format!("{} @ byte {}", path.display(), pos.offset);
-                        let ex = parse_example(&data)
-                            .map_err(|e| Error::msg(format!("{origin}: {e}")))?;
+                        let ex = parse_example(&data).map_err(|e| corrupt_proto(&origin, e))?;
                         decode_episode(&self.features, ex, &origin)
                     }))
                 })),

@@ -54,12 +54,13 @@ pub struct CorruptRecord {
 
 impl CorruptRecord {
     fn into_error(self) -> Error {
-        Error::msg(format!(
-            "{}: corrupt TFRecord at byte offset {}: {}",
-            self.path.display(),
-            self.offset,
-            self.reason
-        ))
+        Error::CorruptData {
+            origin: self.path.display().to_string(),
+            reason: format!(
+                "corrupt TFRecord at byte offset {}: {}",
+                self.offset, self.reason
+            ),
+        }
     }
 }
 

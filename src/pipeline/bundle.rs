@@ -179,6 +179,16 @@ impl Bundle {
         if !path.exists() {
             return Err(Error::checkpoint(path, "no such file or directory"));
         }
+        // A training run directory (or its `latest` file) stands for its newest complete step.
+        let step;
+        let path = match crate::checkpoint::resolve_run_dir(path)? {
+            Some(s) => {
+                step = s;
+                tracing::info!("run directory {}: using {}", path.display(), step.display());
+                step.as_path()
+            }
+            None => path,
+        };
         let is_sat = path.is_file() || path.join("latest").is_file();
         let (root, config, dit) = if is_sat {
             let info = crate::checkpoint::inspect(path)?;
@@ -278,7 +288,9 @@ impl Bundle {
         let vae = need(&o.vae, &config.vae.source, Component::Vae)?;
         let ns = root.join(NORM_STATS_FILE);
         Ok(Self {
-            norm_stats: ns.is_file().then_some(ns),
+            // Present but unreadable (a directory, a dangling link) is kept, so loading it fails
+            // loudly instead of the actions silently staying normalised.
+            norm_stats: ns.symlink_metadata().is_ok().then_some(ns),
             root,
             config,
             dit,

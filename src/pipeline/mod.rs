@@ -131,13 +131,22 @@ impl Denoiser for DitDenoiser<'_> {
             p.inc(1);
         }
         let (t, ta) = (input.video_timestep, input.action_timestep);
-        match input.branches {
-            Branches::Cond => self.forward(input.video, input.actions, t, ta, &self.cond),
+        let p = match input.branches {
+            Branches::Cond => self.forward(input.video, input.actions, t, ta, &self.cond)?,
             Branches::UncondCond => {
                 let two = |x: &Tensor| Tensor::cat(&[x, x], 0);
-                self.forward(&two(input.video)?, &two(input.actions)?, t, ta, &self.both)
+                self.forward(&two(input.video)?, &two(input.actions)?, t, ta, &self.both)?
             }
-        }
+        };
+        let at = |what: &str| {
+            format!(
+                "denoise, model call {} (timestep {t}): the transformer's {what}",
+                self.calls
+            )
+        };
+        crate::util::ensure_finite(&p.actions, &at("action prediction"))?;
+        crate::util::ensure_finite(&p.video, &at("video prediction"))?;
+        Ok(p)
     }
 }
 
@@ -225,6 +234,7 @@ pub fn encode_text(
             model_id: None,
         },
     )?;
+    crate::util::ensure_finite(&encoded.embeddings, "text encoder (T5) output")?;
     Ok(encoded.embeddings)
 }
 
@@ -254,6 +264,7 @@ pub fn image_latents(
         None => posterior.sample(seed ^ OBS_NOISE_SALT)?,
     };
     let z0 = (z0.to_dtype(DType::F32)? * scaling_factor)?.permute((0, 2, 1, 3, 4))?; // B,1,C,h,w
+    crate::util::ensure_finite(&z0, "VAE encode: the observation latent")?;
     let (b, _, c, lh, lw) = z0.dims5()?;
     if frames > 1 {
         Ok(Tensor::cat(
@@ -310,6 +321,9 @@ pub fn denoise(
     if let Some(p) = &den.progress {
         p.finish_and_clear();
     }
+    // Finite model outputs can still overflow in the sampler's arithmetic (a huge --cfg-scale).
+    crate::util::ensure_finite(&out.actions, "denoise: the sampled actions")?;
+    crate::util::ensure_finite(&out.video, "denoise: the sampled video latents")?;
     Ok((out, den.calls))
 }
 
@@ -323,6 +337,7 @@ pub fn predict(
         return Err(Error::msg("predict: no requests"));
     }
     let cfg = &bundle.config;
+    let frames = cfg.sample_latent_frames(opts.latent_frames)?;
     let t_total = Instant::now();
     let dev = &opts.device;
 
@@ -335,9 +350,6 @@ pub fn predict(
     let vae_dt = vae_dtype(opts.dtype, dev);
     let vae = AutoencoderKLCogVideoX::load_parts(&bundle.vae, vae_dt, dev, VaeParts::Encoder)?;
     let obs = observations(bundle, requests, dev)?;
-    let frames = opts
-        .latent_frames
-        .unwrap_or_else(|| cfg.model.latent_frames());
     let noise = opts.noise.as_ref().map(|n| &n.observation);
     let image = image_latents(&vae, &obs, cfg.vae.scaling_factor, frames, noise, opts.seed)?;
     // The encoder is dropped before the DiT loads; imagine loads the decoder after the DiT is gone.
@@ -358,7 +370,9 @@ pub fn predict(
                 AutoencoderKLCogVideoX::load_parts(&bundle.vae, vae_dt, dev, VaeParts::Decoder)?;
             let z = (out.video.permute((0, 2, 1, 3, 4))? / cfg.vae.scaling_factor)?
                 .to_dtype(vae.dtype())?;
-            Some(vae.decode(&z)?.to_dtype(DType::F32)?)
+            let v = vae.decode(&z)?.to_dtype(DType::F32)?;
+            crate::util::ensure_finite(&v, "VAE decode: the imagined frames")?;
+            Some(v)
         }
         false => None,
     };

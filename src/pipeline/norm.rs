@@ -31,6 +31,16 @@ impl NormStatsFile {
                     format!("dataset `{k}`: q01/q99/min/max/mask have different lengths"),
                 ));
             }
+            // Unnormalising maps [-1, 1] onto [q01, q99]: inverted or non-finite bounds would
+            // silently flip or poison the actions sent to the robot.
+            for (d, (lo, hi)) in a.q01.iter().zip(&a.q99).enumerate() {
+                if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                    return Err(Error::checkpoint(
+                        path,
+                        format!("dataset `{k}` action dim {d}: expected finite q01 <= q99, found q01 {lo}, q99 {hi}"),
+                    ));
+                }
+            }
         }
         Ok(Self {
             stats,
@@ -113,6 +123,20 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("1 dimensions"));
+    }
+
+    #[test]
+    fn inverted_quantiles_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = file(dir.path());
+        let text =
+            std::fs::read_to_string(&p)
+                .unwrap()
+                .replacen("\"q99\":[2.0", "\"q99\":[-3.0", 1);
+        assert!(text.contains("-3.0"), "{text}");
+        std::fs::write(&p, text).unwrap();
+        let e = NormStatsFile::load(&p).unwrap_err().to_string();
+        assert!(e.contains("q01 <= q99") && e.contains("dim 0"), "{e}");
     }
 
     #[test]

@@ -25,6 +25,10 @@ pub fn load_observation(path: &Path) -> Result<Rgb8> {
         ))
     })?;
     check_size(w, h).map_err(|m| Error::msg(format!("{}: {m}", path.display())))?;
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        crate::data::image::check_jpeg_complete(&bytes)
+            .map_err(|e| Error::msg(format!("{}: {e}", path.display())))?;
+    }
     let img = image::load_from_memory(&bytes)
         .map_err(|e| Error::msg(format!("{}: cannot decode image: {e}", path.display())))?;
     let rgb = img.to_rgb8();
@@ -119,6 +123,21 @@ mod tests {
         std::fs::write(&junk, b"definitely not an image").unwrap();
         let e = load_observation(&junk).unwrap_err().to_string();
         assert!(e.contains("j.png"), "{e}");
+        let jpg = write(
+            dir.path(),
+            "o.jpg",
+            image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(
+                32,
+                32,
+                image::Rgb([9, 99, 199]),
+            )),
+        );
+        load_observation(&jpg).unwrap();
+        let bytes = std::fs::read(&jpg).unwrap();
+        let cut = dir.path().join("cut.jpg");
+        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        let e = load_observation(&cut).unwrap_err().to_string();
+        assert!(e.contains("cut.jpg") && e.contains("truncated JPEG"), "{e}");
         let e = load_observation(&dir.path().join("missing.png"))
             .unwrap_err()
             .to_string();

@@ -93,6 +93,7 @@ impl LoadedPolicy {
     ) -> Result<Self> {
         opts.progress = false;
         opts.decode = false;
+        bundle.config.sample_latent_frames(opts.latent_frames)?;
         let dev = opts.device.clone();
         // The server never decodes: encoder only.
         let vae = AutoencoderKLCogVideoX::load_parts(
@@ -107,9 +108,15 @@ impl LoadedPolicy {
             .as_deref()
             .map(NormStatsFile::load)
             .transpose()?;
-        let default_unnorm_key = match &stats {
-            Some(s) => Some(s.select(unnorm_key.as_deref())?.0.to_string()),
-            None => {
+        let default_unnorm_key = match (&stats, &unnorm_key) {
+            (Some(s), _) => Some(s.select(unnorm_key.as_deref())?.0.to_string()),
+            (None, Some(k)) => {
+                return Err(Error::checkpoint(
+                    &bundle.root,
+                    format!("--unnorm-key `{k}` needs the checkpoint's norm_stats.json, which is missing: the actions cannot be unnormalised (drop --unnorm-key to serve raw, normalised actions)"),
+                ))
+            }
+            (None, None) => {
                 tracing::warn!("checkpoint has no norm_stats.json: `actions` will be the raw (normalised) model output");
                 None
             }
@@ -139,7 +146,7 @@ impl LoadedPolicy {
             "unnorm_keys": self.stats.as_ref().map(|s| s.stats.keys().cloned().collect::<Vec<_>>()),
             "robot_id": self.opts.robot_id,
             "seed": self.opts.seed,
-            "latent_frames": self.opts.latent_frames.unwrap_or_else(|| cfg.model.latent_frames()),
+            "latent_frames": cfg.sample_latent_frames(self.opts.latent_frames).unwrap_or(0),
         })
     }
 
@@ -196,9 +203,7 @@ impl LoadedPolicy {
         let cfg = &self.bundle.config;
         let (h, w) = cfg.image_size();
         let obs = observation_tensor(&req.image, h, w, &opts.device)?;
-        let frames = opts
-            .latent_frames
-            .unwrap_or_else(|| cfg.model.latent_frames());
+        let frames = cfg.sample_latent_frames(opts.latent_frames)?;
         let image = pipeline::image_latents(
             &self.vae,
             &obs,

@@ -16,6 +16,25 @@ pub const IMAGE_KEYS: [&str; 2] = ["observation/image", "image"];
 pub const MAX_SESSION_NAME: usize = 256;
 /// Keys of the instruction.
 pub const PROMPT_KEYS: [&str; 3] = ["prompt", "instruction", "task_description"];
+/// Longest instruction accepted, in characters (checked before tokenizing). T5 keeps the first
+/// `text.max_length` tokens (226), a few hundred characters of English; the rest is cut anyway.
+pub const MAX_INSTRUCTION_CHARS: usize = 2000;
+
+/// Refuses an empty or over-long instruction (`key` names the field in the message).
+pub fn check_instruction(key: &str, s: &str) -> Result<()> {
+    if s.trim().is_empty() {
+        return Err(Error::msg(format!(
+            "`{key}` is empty: VideoVLA is conditioned on the instruction"
+        )));
+    }
+    if s.chars().nth(MAX_INSTRUCTION_CHARS).is_some() {
+        return Err(Error::msg(format!(
+            "`{key}` is {} characters long; the limit is {MAX_INSTRUCTION_CHARS}",
+            s.chars().count()
+        )));
+    }
+    Ok(())
+}
 
 /// `[H, W, 3]` (or `[H, W, 4]`, alpha dropped; leading 1s squeezed) uint8 -> an RGB image.
 pub fn image_from_ndarray(a: &NdArray) -> Result<Rgb8> {
@@ -85,6 +104,23 @@ fn describe(v: &Value) -> String {
     }
 }
 
+/// Why `v` is not usable text: invalid UTF-8 (with the byte offset) or another type.
+fn not_text(key: &str, v: &Value) -> Error {
+    let bytes = match v {
+        Value::String(s) => Some(s.as_bytes()),
+        Value::Binary(b) => Some(b.as_slice()),
+        _ => None,
+    };
+    match bytes.map(std::str::from_utf8) {
+        Some(Err(e)) => Error::msg(format!(
+            "`{key}` is not valid UTF-8 (invalid byte at offset {} of {})",
+            e.valid_up_to(),
+            bytes.map_or(0, <[u8]>::len)
+        )),
+        _ => Error::msg(format!("`{key}` must be a str, found {}", mn::type_name(v))),
+    }
+}
+
 /// An openpi observation dict -> a request. Accepts `observation/image` (or `image`, or a nested
 /// `observation: {image}`), `prompt` (or `instruction`), optional `robot_id`, `seed`, `unnorm_key`.
 pub fn parse_observation(v: &Value) -> Result<PolicyRequest> {
@@ -107,25 +143,11 @@ pub fn parse_observation(v: &Value) -> Result<PolicyRequest> {
     let image = image_from_ndarray(&arr).map_err(|e| Error::msg(format!("`{ikey}`: {e}")))?;
     let (pkey, prompt) = find(map, &PROMPT_KEYS)
         .ok_or_else(|| Error::msg(format!("observation has no instruction: expected key `prompt` (or `instruction`) holding a str; keys present: [{}]", key_list(map))))?;
-    let instruction = mn::as_text(prompt).ok_or_else(|| {
-        Error::msg(format!(
-            "`{pkey}` must be a str, found {}",
-            mn::type_name(prompt)
-        ))
-    })?;
-    if instruction.trim().is_empty() {
-        return Err(Error::msg(format!(
-            "`{pkey}` is empty: VideoVLA is conditioned on the instruction"
-        )));
-    }
+    let instruction = mn::as_text(prompt).ok_or_else(|| not_text(pkey, prompt))?;
+    check_instruction(pkey, &instruction)?;
     let unnorm_key = match mn::map_get(map, "unnorm_key") {
         None | Some(Value::Nil) => None,
-        Some(v) => Some(mn::as_text(v).ok_or_else(|| {
-            Error::msg(format!(
-                "`unnorm_key` must be a str, found {}",
-                mn::type_name(v)
-            ))
-        })?),
+        Some(v) => Some(mn::as_text(v).ok_or_else(|| not_text("unnorm_key", v))?),
     };
     Ok(PolicyRequest {
         image,
@@ -311,8 +333,9 @@ pub fn image_from_json(v: &serde_json::Value) -> Result<Rgb8> {
             for (y, row) in rows.iter().enumerate() {
                 let row = row.as_array().filter(|r| r.len() == w).ok_or_else(|| Error::msg(format!("`image` row {y} is not a list of {w} pixels")))?;
                 for (x, px) in row.iter().enumerate() {
-                    let px = px.as_array().filter(|p| p.len() == 3).ok_or_else(|| Error::msg(format!("`image`[{y}][{x}] is not an [r, g, b] triple")))?;
-                    for c in px {
+                    // RGBA pixels lose their alpha, as the websocket's [H, W, 4] arrays do.
+                    let px = px.as_array().filter(|p| p.len() == 3 || p.len() == 4).ok_or_else(|| Error::msg(format!("`image`[{y}][{x}] is not an [r, g, b] (or [r, g, b, a]) pixel")))?;
+                    for c in &px[..3] {
                         let c = c.as_u64().filter(|c| *c <= 255).ok_or_else(|| Error::msg(format!("`image`[{y}][{x}] holds {c}, not a uint8")))?;
                         data.push(c as u8);
                     }
@@ -356,11 +379,7 @@ pub fn parse_act_step(body: &[u8]) -> Result<(PolicyRequest, LoopKeys)> {
         .as_str()
         .ok_or_else(|| Error::msg("`instruction` must be a string"))?
         .to_string();
-    if instruction.trim().is_empty() {
-        return Err(Error::msg(
-            "`instruction` is empty: VideoVLA is conditioned on the instruction",
-        ));
-    }
+    check_instruction("instruction", &instruction)?;
     let uint = |k: &str, max: u64| -> Result<Option<u64>> {
         match o.get(k) {
             None | Some(serde_json::Value::Null) => Ok(None),
@@ -526,6 +545,75 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("session"), "{e}");
+    }
+
+    #[test]
+    fn bad_text_and_long_instructions_are_named() {
+        let img = mn::ndarray_value("|u1", &[20, 30, 3], vec![0; 1800]);
+        // A msgpack str `go\xff` (fixstr of 3 bytes): written as `go!`, then the byte swapped.
+        let mut frame = obs(vec![("image", img.clone()), ("prompt", Value::from("go!"))]);
+        let at = frame
+            .windows(4)
+            .position(|w| w == b"\xa3go!")
+            .expect("the prompt bytes");
+        frame[at + 3] = 0xff;
+        let e = decode_observation(&frame).unwrap_err().to_string();
+        assert!(
+            e.contains("`prompt` is not valid UTF-8") && e.contains("offset 2 of 3"),
+            "{e}"
+        );
+        let long = "x".repeat(MAX_INSTRUCTION_CHARS + 1);
+        let e = decode_observation(&obs(vec![
+            ("image", img.clone()),
+            ("prompt", Value::from(long.as_str())),
+        ]))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("2001 characters") && e.contains("2000"), "{e}");
+        let at_limit = "é".repeat(MAX_INSTRUCTION_CHARS);
+        decode_observation(&obs(vec![
+            ("image", img),
+            ("prompt", Value::from(at_limit.as_str())),
+        ]))
+        .unwrap();
+        let rows: Vec<Vec<[u8; 3]>> = vec![vec![[1, 2, 3]; 16]; 16];
+        let e = parse_act(
+            serde_json::json!({"image": rows, "instruction": long})
+                .to_string()
+                .as_bytes(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("2001 characters"), "{e}");
+    }
+
+    #[test]
+    fn rgba_images_are_taken_alike_on_both_endpoints() {
+        let rgba: Vec<u8> = (0..16 * 16).flat_map(|i| [i as u8, 2, 3, 255]).collect();
+        let ws = decode_observation(&obs(vec![
+            (
+                "image",
+                mn::ndarray_value("|u1", &[16, 16, 4], rgba.clone()),
+            ),
+            ("prompt", Value::from("go")),
+        ]))
+        .unwrap();
+        let rows: Vec<Vec<[u8; 4]>> = rgba
+            .chunks_exact(4 * 16)
+            .map(|r| {
+                r.chunks_exact(4)
+                    .map(|p| [p[0], p[1], p[2], p[3]])
+                    .collect()
+            })
+            .collect();
+        let http = parse_act(
+            serde_json::json!({"image": rows, "instruction": "go"})
+                .to_string()
+                .as_bytes(),
+        )
+        .unwrap();
+        assert_eq!(ws.image, http.image);
+        assert_eq!(http.image.data[3..6], [1, 2, 3]);
     }
 
     #[test]

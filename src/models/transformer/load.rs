@@ -18,8 +18,6 @@ use std::path::{Path, PathBuf};
 pub const SAT_FINAL_NORM_EPS: f64 = 1e-6;
 /// Std of the normal init of freshly created parameters (`--allow-missing`).
 pub const INIT_STD: f64 = 0.02;
-/// Keys under which torch pickles nest the state dict (SAT: `module`).
-const PICKLE_KEYS: &[&str] = &["module", "state_dict"];
 
 /// Every parameter [`Transformer::new`] reads, with its shape, in our naming.
 pub fn expected_shapes(cfg: &TransformerConfig) -> BTreeMap<String, Vec<usize>> {
@@ -140,25 +138,10 @@ pub struct StateDict {
     pub source_config: Option<TransformerConfig>,
 }
 
+/// The state dict of a torch zip pickle (top level, or nested under `module` / `state_dict` /
+/// `model`), every storage entry CRC-checked as it is read.
 fn read_pickle(path: &Path) -> Result<Vec<(String, Tensor)>> {
-    let wrap = |e: candle_core::Error| {
-        Error::checkpoint(path, format!("not a readable torch zip pickle: {e}"))
-    };
-    let top = candle_core::pickle::read_all_with_key(path, None).map_err(wrap)?;
-    if !top.is_empty() {
-        return Ok(top);
-    }
-    for key in PICKLE_KEYS {
-        if let Ok(t) = candle_core::pickle::read_all_with_key(path, Some(key)) {
-            if !t.is_empty() {
-                return Ok(t);
-            }
-        }
-    }
-    Err(Error::checkpoint(
-        path,
-        format!("torch pickle holds no tensors at the top level nor under {PICKLE_KEYS:?}"),
-    ))
+    crate::checkpoint::read_pickle_verified(path)
 }
 
 /// Reads every tensor of the files with plain reads (no mmap), one tensor at a time, so peak
@@ -473,6 +456,11 @@ pub fn validate_and_fill(
     let fresh_lora = sd.config.lora.is_some() && !sd.tensors.keys().any(|k| is_lora_key(k));
     for (name, shape) in &want {
         match sd.tensors.get(name) {
+            // Integer weights would be cast to float silently by the var builder.
+            Some(t) if !t.dtype().is_float() => mis_shaped.push(format!(
+                "{name} (stored as {:?}; weights must be floating point: f32, f16, bf16 or f64)",
+                t.dtype()
+            )),
             Some(t) if t.dims() == shape.as_slice() => {}
             Some(t) => {
                 mis_shaped.push(format!("{name} (expected {shape:?}, found {:?})", t.dims()))
