@@ -14,13 +14,13 @@ use image::RgbImage;
 use std::path::{Path, PathBuf};
 use videovla::models::transformer::Objective;
 use videovla::pipeline::predict;
-
-/// Highest `--fps` the MP4 writer takes.
-const MAX_FPS: f64 = 240.0;
 use videovla::video::{
     contact_sheet, frames_from_tensor, load_frames, save_png, side_by_side, write_mp4, write_pngs,
     ContactSheet,
 };
+
+/// Highest `--fps` the MP4 writer takes.
+const MAX_FPS: f64 = 240.0;
 
 #[derive(Args, Debug)]
 pub struct ImagineArgs {
@@ -174,7 +174,7 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
         "seed": a.sample.seed,
     });
     let json_path = a.output.join("actions.json");
-    videovla::video::write_atomic(
+    videovla::util::fs::write_atomic(
         &json_path,
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
