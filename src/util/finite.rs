@@ -2,11 +2,11 @@
 //! naming the stage, never a result.
 
 /// Errors when `t` holds a NaN or an infinity: `what` names the stage and tensor, the message
-/// says how many values are bad. One reduction on the happy path (x - x is NaN exactly where x is
+/// says how many values are bad. One reduction on the happy path (0 * x is NaN exactly where x is
 /// not finite).
 pub fn ensure_finite(t: &candle_core::Tensor, what: &str) -> crate::Result<()> {
     let x = t.to_dtype(candle_core::DType::F32)?.flatten_all()?;
-    let probe = (&x - &x)?.sum_all()?.to_scalar::<f32>()?;
+    let probe = (&x * 0.0)?.sum_all()?.to_scalar::<f32>()?;
     if probe == 0.0 {
         return Ok(());
     }
