@@ -135,7 +135,8 @@ mod tests {
         load_observation(&jpg).unwrap();
         let bytes = std::fs::read(&jpg).unwrap();
         let cut = dir.path().join("cut.jpg");
-        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        // Cut inside the scan data (the headers are intact, so the size reads fine).
+        std::fs::write(&cut, &bytes[..bytes.len() - 10]).unwrap();
         let e = load_observation(&cut).unwrap_err().to_string();
         assert!(e.contains("cut.jpg") && e.contains("truncated JPEG"), "{e}");
         let e = load_observation(&dir.path().join("missing.png"))
