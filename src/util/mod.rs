@@ -1,9 +1,12 @@
 //! Infrastructure shared by every layer: atomic file writes ([`fs`]), process measurements
-//! ([`proc`]), the seeded random streams ([`rng`]) and message helpers ([`text`]).
+//! ([`proc`]), the seeded random streams ([`rng`]), message helpers ([`text`]) and finiteness
+//! checks on model outputs ([`finite`]).
 
+pub mod finite;
 pub mod fs;
 pub mod proc;
 pub mod rng;
 pub mod text;
 
+pub use finite::ensure_finite;
 pub use text::{did_you_mean, edit_distance, human_bytes};
