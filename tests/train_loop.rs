@@ -1,13 +1,15 @@
 //! `videovla train` end to end on the tiny demo recipe with the TFDS-written RLDS fixture:
-//! resume after an exit reproduces the uninterrupted loss sequence and weights bit for bit; a
-//! `kill -9` in the middle of a checkpoint write leaves the previous checkpoint loadable (by
-//! `videovla predict`) and resuming from it again reproduces the uninterrupted run. Training
-//! from a `videovla preprocess` latent cache runs, resumes bit for bit and refuses a recipe the
-//! cache was not built for.
+//! resume after a stop reproduces the uninterrupted loss sequence and weights bit for bit; a
+//! crash in the middle of a checkpoint write (injected through `TrainOptions::fault`) leaves the
+//! previous checkpoint loadable (by `videovla predict`) and resuming from it again reproduces
+//! the uninterrupted run. Training from a `videovla preprocess` latent cache runs, resumes bit
+//! for bit and refuses a recipe the cache was not built for.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::sync::Arc;
+use videovla::train::checkpoint::SavePoint;
+use videovla::train::{TrainConfig, TrainOptions};
 
 const BIN: &str = env!("CARGO_BIN_EXE_videovla");
 const STEPS: usize = 4;
@@ -41,9 +43,47 @@ fn sets() -> Vec<String> {
 fn cmd(args: &[String]) -> Command {
     let mut c = Command::new(BIN);
     c.current_dir(root()).arg("-q").args(args);
-    c.env_remove(videovla::train::checkpoint::PAUSE_ENV)
-        .env_remove(videovla::train::trainer::EXIT_ENV);
     c
+}
+
+/// Trains in this process (`resume`: continues `run`'s `latest`); with `fail_at`, the
+/// checkpoint write of that step fails at that point, as a crash there would.
+fn train_here(
+    run: &Path,
+    sets: &[String],
+    resume: bool,
+    fail_at: Option<(usize, SavePoint)>,
+) -> videovla::Result<videovla::train::TrainSummary> {
+    let recipe = TrainConfig::load("demo", sets).unwrap();
+    let fault = fail_at.map(|(step, point)| {
+        let f: videovla::train::checkpoint::FaultHook = Arc::new(move |s, p| {
+            if (s, p) == (step, point) {
+                Err(videovla::Error::msg(format!(
+                    "injected failure at {p:?} of step {s}"
+                )))
+            } else {
+                Ok(())
+            }
+        });
+        f
+    });
+    let opts = TrainOptions {
+        run_dir: run.to_path_buf(),
+        resume,
+        device: candle_core::Device::Cpu,
+        progress: false,
+        fault,
+    };
+    videovla::train::train(recipe, &[], &opts)
+}
+
+/// A run that must fail where it was told to.
+fn fails_at(r: videovla::Result<videovla::train::TrainSummary>, point: SavePoint) {
+    let e = r
+        .err()
+        .expect("the injected failure stops the run")
+        .to_string();
+    assert!(e.contains(&format!("injected failure at {point:?}")), "{e}");
 }
 
 fn train_args(run: &Path) -> Vec<String> {
@@ -93,7 +133,7 @@ fn resume_and_kill_during_checkpoint_reproduce_the_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     // A: uninterrupted.
     let a = tmp.path().join("a");
-    ok(cmd(&train_args(&a)));
+    train_here(&a, &sets(), false, None).unwrap();
     let la = losses(&a);
     assert_eq!(la.len(), STEPS, "{la:?}");
     assert!(la.iter().all(|x| x.1.is_finite() && x.1 > 0.0), "{la:?}");
@@ -105,48 +145,41 @@ fn resume_and_kill_during_checkpoint_reproduce_the_uninterrupted_run() {
         "{v:?}"
     );
 
-    // B: exits right after the step-2 checkpoint, then resumes.
+    // B: stops right after the step-2 checkpoint, then resumes.
     let b = tmp.path().join("b");
-    let mut c = cmd(&train_args(&b));
-    c.env(videovla::train::trainer::EXIT_ENV, EVERY.to_string());
-    ok(c);
+    fails_at(
+        train_here(&b, &sets(), false, Some((EVERY, SavePoint::Published))),
+        SavePoint::Published,
+    );
     assert_eq!(losses(&b).len(), EVERY);
     assert!(!b.join(format!("step-{STEPS}")).exists());
-    ok(cmd(&resume_args(&b)));
+    train_here(&b, &[], true, None).unwrap();
     assert_eq!(losses(&b), la, "resumed loss sequence differs");
     assert!(
         weights(&b, STEPS) == weights(&a, STEPS),
         "resumed weights differ"
     );
 
-    // C: SIGKILL while the step-4 checkpoint is half written.
+    // C: a crash while the step-4 checkpoint is half written (weights file only).
     let cdir = tmp.path().join("c");
-    let mut c = cmd(&train_args(&cdir));
-    c.env(videovla::train::checkpoint::PAUSE_ENV, STEPS.to_string())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null());
-    let mut child = c.spawn().unwrap();
-    let marker = cdir.join(videovla::train::checkpoint::PAUSE_MARKER);
-    let t0 = Instant::now();
-    while !marker.exists() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(300),
-            "never reached the checkpoint write"
-        );
-        if let Some(st) = child.try_wait().unwrap() {
-            panic!("trainer exited early: {st}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
-    let temps: Vec<_> = std::fs::read_dir(&cdir)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-step-"))
-        .collect();
+    fails_at(
+        train_here(
+            &cdir,
+            &sets(),
+            false,
+            Some((STEPS, SavePoint::WeightsWritten)),
+        ),
+        SavePoint::WeightsWritten,
+    );
+    let temps = |d: &Path| -> Vec<_> {
+        std::fs::read_dir(d)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp-step-"))
+            .collect()
+    };
     assert_eq!(
-        temps.len(),
+        temps(&cdir).len(),
         1,
         "the interrupted write is left as a temp dir"
     );
@@ -182,7 +215,7 @@ fn resume_and_kill_during_checkpoint_reproduce_the_uninterrupted_run() {
         .expect("a JSON object")
         .unwrap();
     assert_eq!(v["actions"].as_array().unwrap().len(), 6, "{v}");
-    // Resume after the kill: the temp dir is cleaned and the run matches A.
+    // Resume after the crash (as the CLI): the temp dir is cleaned and the run matches A.
     ok(cmd(&resume_args(&cdir)));
     assert_eq!(
         losses(&cdir),
@@ -190,9 +223,32 @@ fn resume_and_kill_during_checkpoint_reproduce_the_uninterrupted_run() {
         "loss sequence after kill + resume differs"
     );
     assert!(weights(&cdir, STEPS) == weights(&a, STEPS));
-    assert!(!cdir
-        .join(videovla::train::checkpoint::PAUSE_MARKER)
-        .exists());
+    assert!(temps(&cdir).is_empty(), "the stale temp dir is removed");
+}
+
+/// A record logged before a crash is logged again, identically, after the resume: the train
+/// record of step 3 averages steps 1..=3 even when the run resumes from the step-2 checkpoint.
+#[test]
+fn resume_logs_the_same_record_for_an_already_logged_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("r");
+    let mut s = sets();
+    s.extend([
+        "log_every=3".into(),
+        "validation.open_loop_windows=0".into(),
+    ]);
+    fails_at(
+        train_here(&run, &s, false, Some((STEPS, SavePoint::WeightsWritten))),
+        SavePoint::WeightsWritten,
+    );
+    let before = losses(&run);
+    assert_eq!(
+        before.iter().map(|x| x.0).collect::<Vec<_>>(),
+        vec![3, STEPS],
+        "{before:?}"
+    );
+    train_here(&run, &[], true, None).unwrap();
+    assert_eq!(losses(&run), before, "the resumed run logs other losses");
 }
 
 #[test]
@@ -253,18 +309,23 @@ fn preprocess(out: &Path) {
 /// held out for the on-the-fly validation; the bundle's norm stats, which the cache used).
 fn cached_train_args(run: &Path, cache: &Path, extra: &[&str]) -> Vec<String> {
     let mut a = train_args(run);
-    for s in [
-        format!("data.latent_cache={}", cache.display()),
-        "data.norm_stats=assets/tiny-videovla/norm_stats.json".into(),
-        r#"data.holdout.episodes={"fractal20220817_data": [1], "bridge_orig": []}"#.into(),
-    ]
-    .into_iter()
-    .chain(extra.iter().map(|s| s.to_string()))
-    {
+    for s in cached_sets(cache, extra).into_iter().skip(sets().len()) {
         a.push("--set".into());
         a.push(s);
     }
     a
+}
+
+/// The `--set` list of [`cached_train_args`].
+fn cached_sets(cache: &Path, extra: &[&str]) -> Vec<String> {
+    let mut s = sets();
+    s.extend([
+        format!("data.latent_cache={}", cache.display()),
+        "data.norm_stats=assets/tiny-videovla/norm_stats.json".into(),
+        r#"data.holdout.episodes={"fractal20220817_data": [1], "bridge_orig": []}"#.into(),
+    ]);
+    s.extend(extra.iter().map(|s| s.to_string()));
+    s
 }
 
 #[test]
@@ -275,7 +336,7 @@ fn trains_from_the_latent_cache_and_resumes_bit_for_bit() {
 
     // A: uninterrupted, from the cache.
     let a = tmp.path().join("a");
-    ok(cmd(&cached_train_args(&a, &cache, &[])));
+    train_here(&a, &cached_sets(&cache, &[]), false, None).unwrap();
     let la = losses(&a);
     assert_eq!(la.len(), STEPS, "{la:?}");
     assert!(la.iter().all(|x| x.1.is_finite() && x.1 > 0.0), "{la:?}");
@@ -293,9 +354,15 @@ fn trains_from_the_latent_cache_and_resumes_bit_for_bit() {
     // B: exits after the step-2 checkpoint, resumes (the recipe, cache path included, comes
     // from the checkpoint): same losses and weights bit for bit.
     let b = tmp.path().join("b");
-    let mut c = cmd(&cached_train_args(&b, &cache, &[]));
-    c.env(videovla::train::trainer::EXIT_ENV, EVERY.to_string());
-    ok(c);
+    fails_at(
+        train_here(
+            &b,
+            &cached_sets(&cache, &[]),
+            false,
+            Some((EVERY, SavePoint::Published)),
+        ),
+        SavePoint::Published,
+    );
     assert_eq!(losses(&b).len(), EVERY);
     ok(cmd(&resume_args(&b)));
     assert_eq!(losses(&b), la, "resumed loss sequence differs");

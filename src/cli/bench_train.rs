@@ -1,7 +1,7 @@
 //! `videovla bench train`: samples/s and peak RSS of one training step of the DiT — the
 //! released objective's noising (`TrainingObjective`), forward, loss, backward and an AdamW step
-//! over every parameter — at a config's sizes (default `configs/bench-medium.json`), with random
-//! weights. `scripts/bench_torch.py train` times the same step of the released engine
+//! over every parameter, through the trainer's own `train::step` — at a config's sizes
+//! (default `configs/bench-medium.json`), with random weights. `scripts/bench_torch.py train` times the same step of the released engine
 //! (`SATVideoDiffusionEngine_withact.forward` + `loss.backward()` + `torch.optim.AdamW`), and
 //! `scripts/bench_torch.py compare-train` alternates the two.
 
@@ -16,6 +16,7 @@ use videovla::config::Config;
 use videovla::diffusion::{NoiseSource, Prediction, TrainingObjective};
 use videovla::models::transformer::{expected_shapes, DitInputs, Transformer};
 use videovla::train::optim::{AdamW, AdamWParams};
+use videovla::train::step::{step as train_step, MicroLoss, StepOptions, StepOutcome};
 
 /// The paper's optimiser settings (lr 1e-5, weight decay 1e-4; torch's default betas/eps).
 const LR: f64 = 1e-5;
@@ -129,49 +130,43 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
     let ids = Tensor::new(vec![ROBOT_ID; b].as_slice(), dev)?;
     let obj = TrainingObjective::from_config(&cfg.diffusion)?;
 
-    // Returns (loss, [forward + loss, backward, optimizer] seconds).
+    // One trainer step (train::step: loss, backward, accumulation, clipping, AdamW) at
+    // grad_accum 1 and no clipping, the released step. Returns (loss, [forward + loss,
+    // backward, optimizer] seconds).
+    let opts = StepOptions {
+        lr: LR,
+        grad_accum: 1,
+        clip: None,
+    };
     let mut step = |src: &mut NoiseSource| -> Result<(f64, [f64; 3])> {
-        let t0 = Instant::now();
-        let nb = obj.noise(&x0, &actions, src)?;
-        let t: Vec<f32> = nb.video_timesteps.iter().map(|&t| t as f32).collect();
-        let t = Tensor::new(t.as_slice(), dev)?;
-        let mut inp = DitInputs::new(&nb.video, &text, &t);
-        inp.image_latents = Some(&concat);
-        inp.actions = Some(&nb.actions);
-        inp.robot_ids = Some(&ids);
-        let out = model.forward(&inp)?;
-        let pred = Prediction {
-            video: out.video.to_dtype(DType::F32)?,
-            actions: out
+        let out = train_step(&mut opt, &opts, |_| {
+            let nb = obj.noise(&x0, &actions, src)?;
+            let t: Vec<f32> = nb.video_timesteps.iter().map(|&t| t as f32).collect();
+            let t = Tensor::new(t.as_slice(), dev)?;
+            let mut inp = DitInputs::new(&nb.video, &text, &t);
+            inp.image_latents = Some(&concat);
+            inp.actions = Some(&nb.actions);
+            inp.robot_ids = Some(&ids);
+            let out = model.forward(&inp)?;
+            let action = out
                 .action
-                .context("model has no action head")?
-                .to_dtype(DType::F32)?,
-        };
-        let loss = obj.loss(&nb, &pred, &x0, &actions)?;
-        let value = loss.total.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        let t1 = Instant::now();
-        let grads = loss.total.backward()?;
-        let t2 = Instant::now();
-        let gs: Vec<Tensor> = opt
-            .vars()
-            .iter()
-            .map(|(n, v)| {
-                grads
-                    .get(v.as_tensor())
-                    .cloned()
-                    .with_context(|| format!("no gradient for `{n}`"))
+                .ok_or_else(|| videovla::Error::msg("model has no action head"))?;
+            let pred = Prediction {
+                video: out.video.to_dtype(DType::F32)?,
+                actions: action.to_dtype(DType::F32)?,
+            };
+            let loss = obj.loss(&nb, &pred, &x0, &actions)?;
+            // The parts are not reported: skip their device syncs.
+            Ok(MicroLoss {
+                total: loss.total,
+                video: f64::NAN,
+                action: f64::NAN,
             })
-            .collect::<Result<_>>()?;
-        opt.step(&gs, LR)?;
-        let t3 = Instant::now();
-        Ok((
-            value,
-            [
-                (t1 - t0).as_secs_f64(),
-                (t2 - t1).as_secs_f64(),
-                (t3 - t2).as_secs_f64(),
-            ],
-        ))
+        })?;
+        match out {
+            StepOutcome::Applied(s) => Ok((s.loss, s.phase_s)),
+            StepOutcome::NonFinite { what } => anyhow::bail!("bench train step: non-finite {what}"),
+        }
     };
 
     let _ = std::fs::write("/proc/self/clear_refs", "5"); // reset VmHWM for this case

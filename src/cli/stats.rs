@@ -7,12 +7,11 @@ use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
-use videovla::data::proprio::ProprioRows;
 use videovla::data::registry::Registry;
 use videovla::data::rlds::ReadOptions;
-use videovla::data::source::{Frames, OpenedDataset};
+use videovla::data::source::OpenedDataset;
 use videovla::data::stats::{
-    compute_proprio_stats, compute_stats, read_norm_stats, write_norm_stats, NormStats,
+    dataset_stats, read_norm_stats, write_norm_stats, NormStats, ProprioPolicy,
 };
 use videovla::data::tfrecord::OnCorrupt;
 use videovla::data::transforms::ActionOrder;
@@ -79,38 +78,8 @@ pub fn run(g: &GlobalOpts, a: StatsArgs) -> Result<()> {
     } else {
         indicatif::ProgressBar::new(n as u64)
     };
-    let mut episodes = Vec::with_capacity(n);
-    let mut proprio: Vec<ProprioRows> = Vec::new();
-    for i in 0..n {
-        let (raw, std) = ds.episode_with(i, Frames::None)?;
-        if let Some(rows) = ds.proprio(i, &raw, &std)? {
-            if let Some(first) = proprio.first().map(|r| r.dim) {
-                anyhow::ensure!(
-                    rows.dim == first,
-                    "dataset `{}` episode {i}: proprio has {} dims per step, episode 0 has {first}",
-                    ds.name,
-                    rows.dim
-                );
-            }
-            proprio.push(rows);
-        }
-        episodes.push(
-            std.actions
-                .into_iter()
-                .map(|mut x| {
-                    order.apply(&mut x);
-                    x
-                })
-                .collect::<Vec<_>>(),
-        );
-        bar.inc(1);
-    }
+    let st = dataset_stats(&ds, 0..n, order, ProprioPolicy::Fail, &|| bar.inc(1))?;
     bar.finish_and_clear();
-    let mut st = compute_stats(&episodes, order)?;
-    if ds.config.proprio.is_some() {
-        st.proprio =
-            Some(compute_proprio_stats(&proprio).with_context(|| format!("{}: proprio", ds.name))?);
-    }
     let mut all: NormStats = if a.output.is_file() {
         read_norm_stats(&a.output)?
     } else {

@@ -62,6 +62,7 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
             resume,
             device: rt.device.clone(),
             progress: !g.quiet,
+            fault: None,
         },
     )
     .with_context(|| format!("training into {}", run_dir.display()))?;

@@ -18,7 +18,7 @@
 //! (area fraction in `scale`, log-uniform aspect ratio, 10 tries then a center crop) and resizes
 //! back bilinearly (half-pixel centres, as `F.interpolate(align_corners=False)`).
 
-use super::loader::Rng;
+use super::rng::Rng;
 use super::window::{Window, WindowSpec};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};

@@ -1,4 +1,4 @@
-//! `tf.train.Example` decoding (and encoding, for tests/benchmarks), hand-written.
+//! `tf.train.Example` decoding (and encoding, for the tests), hand-written.
 //!
 //! The messages are tiny (`tensorflow/core/example/{example,feature}.proto`):
 //! `Example{features=1}`, `Features{map<string,Feature> feature=1}`,
@@ -216,6 +216,7 @@ pub fn parse_example(buf: &[u8]) -> Result<Example> {
     Ok(out)
 }
 
+#[cfg(test)]
 fn put_varint(out: &mut Vec<u8>, mut v: u64) {
     while v >= 0x80 {
         out.push((v as u8) | 0x80);
@@ -224,13 +225,16 @@ fn put_varint(out: &mut Vec<u8>, mut v: u64) {
     out.push(v as u8);
 }
 
+#[cfg(test)]
 fn put_len(out: &mut Vec<u8>, field: u64, data: &[u8]) {
     put_varint(out, (field << 3) | WIRE_LEN);
     put_varint(out, data.len() as u64);
     out.extend_from_slice(data);
 }
 
-/// Serializes an Example (keys sorted, lists packed, as TF's own serializer writes them).
+/// Serializes an Example (keys sorted, lists packed, as TF's own serializer writes them);
+/// the decoder's tests round-trip through it.
+#[cfg(test)]
 pub fn encode_example(ex: &Example) -> Vec<u8> {
     let mut keys: Vec<&String> = ex.keys().collect();
     keys.sort();

@@ -414,29 +414,6 @@ impl LatentSample {
     pub fn mode_latents(&self) -> Result<Tensor> {
         Ok((&self.video_mean * self.scaling_factor)?)
     }
-
-    /// Validity per *latent* frame: latent 0 is pixel frame 0, latent j ≥ 1 covers pixel frames
-    /// 4(j-1)+1 ..= 4j (the causal VAE's grouping); valid when all of them are real frames.
-    pub fn latent_frame_mask(&self) -> Vec<bool> {
-        latent_frame_mask(&self.frame_mask)
-    }
-}
-
-/// See [`LatentSample::latent_frame_mask`].
-pub fn latent_frame_mask(frame_mask: &[bool]) -> Vec<bool> {
-    let stride = super::window::VAE_TIME_STRIDE;
-    let n = (frame_mask.len().saturating_sub(1)) / stride + 1;
-    (0..n)
-        .map(|j| {
-            if j == 0 {
-                frame_mask.first().copied().unwrap_or(false)
-            } else {
-                frame_mask[(j - 1) * stride + 1..=j * stride]
-                    .iter()
-                    .all(|&m| m)
-            }
-        })
-        .collect()
 }
 
 type Loaded = Arc<HashMap<String, Tensor>>;
@@ -710,13 +687,6 @@ pub fn verify(dir: &Path) -> Result<VerifyReport> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn latent_mask_groups_frames_as_the_causal_vae() {
-        let m = [true, true, true, true, true, true, true, false, false];
-        assert_eq!(latent_frame_mask(&m), vec![true, true, false]);
-        assert_eq!(latent_frame_mask(&[true]), vec![true]);
-    }
 
     #[test]
     fn safetensors_round_trip_and_sha() {

@@ -8,6 +8,7 @@
 //! (49x3x256x256 f32 = 38.5 MB per window at the default spec).
 
 use super::augment::{augment_windows, AugmentConfig};
+pub use super::rng::Rng;
 use super::source::OpenedDataset;
 use super::stats::NormStats;
 use super::window::{make_windows, Window, WindowSpec};
@@ -16,37 +17,6 @@ use serde::{Deserialize, Serialize};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-
-/// SplitMix64: a tiny seeded generator whose stream never changes across versions.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    /// Uniform in 0..n.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.f64() * n as f64) as usize % n.max(1)
-    }
-    /// Fisher-Yates.
-    pub fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            v.swap(i, self.below(i + 1));
-        }
-    }
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -74,6 +44,25 @@ impl Default for LoaderConfig {
     }
 }
 
+/// The index drawn by `u` in [0, 1) from `weights` (entries <= 0 are never drawn); `None`
+/// when no weight is positive. Each positive weight owns a slice of [0, 1) proportional to it,
+/// in order; rounding past the end falls to the last positive entry. This is the one weighted
+/// draw of the data side: the loader's planner, the trainer's windows and its latent cache.
+pub fn pick_weighted(weights: &[f64], u: f64) -> Option<usize> {
+    let total: f64 = weights.iter().filter(|w| **w > 0.0).sum();
+    let last = weights.iter().rposition(|w| *w > 0.0)?;
+    let mut acc = 0.0;
+    for (i, w) in weights.iter().enumerate() {
+        if *w > 0.0 {
+            acc += w / total;
+            if u < acc {
+                return Some(i);
+            }
+        }
+    }
+    Some(last)
+}
+
 /// One dataset of the mixture.
 pub struct MixtureEntry {
     pub dataset: Arc<OpenedDataset>,
@@ -99,25 +88,16 @@ struct Planner {
 
 impl Planner {
     fn new(seed: u64, sizes: &[usize], weights: &[f64]) -> Self {
-        let total: f64 = weights.iter().sum();
         Self {
             rng: Rng::new(seed),
-            weights: weights.iter().map(|w| w / total).collect(),
+            weights: weights.to_vec(),
             orders: sizes.iter().map(|_| Vec::new()).collect(),
             cursors: sizes.to_vec(),
         }
     }
     fn next(&mut self, sizes: &[usize]) -> Job {
         let u = self.rng.f64();
-        let mut acc = 0.0;
-        let mut ds = self.weights.len() - 1;
-        for (i, w) in self.weights.iter().enumerate() {
-            acc += w;
-            if u < acc {
-                ds = i;
-                break;
-            }
-        }
+        let ds = pick_weighted(&self.weights, u).expect("mixture weights are > 0");
         if self.cursors[ds] >= sizes[ds] {
             let mut o: Vec<usize> = (0..sizes[ds]).collect();
             self.rng.shuffle(&mut o);
@@ -329,5 +309,24 @@ mod tests {
         let mut s = first3.clone();
         s.sort();
         assert_eq!(s, vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn weighted_pick_follows_the_weights() {
+        // Slices of [0, 1): 0.25 for entry 0, nothing for the zero weight, 0.75 for entry 2.
+        let w = [1.0, 0.0, 3.0];
+        assert_eq!(pick_weighted(&w, 0.0), Some(0));
+        assert_eq!(pick_weighted(&w, 0.2499), Some(0));
+        assert_eq!(pick_weighted(&w, 0.25), Some(2));
+        assert_eq!(pick_weighted(&w, 0.999_999), Some(2));
+        assert_eq!(pick_weighted(&[0.0, 0.0], 0.5), None);
+        assert_eq!(pick_weighted(&[2.0, 0.0], 0.9999), Some(0));
+        let mut r = Rng::new(3);
+        let n = 20_000;
+        let hits = (0..n)
+            .filter(|_| pick_weighted(&w, r.f64()) == Some(2))
+            .count();
+        let frac = hits as f64 / n as f64;
+        assert!((frac - 0.75).abs() < 0.02, "{frac}");
     }
 }

@@ -17,6 +17,7 @@ pub mod preprocess;
 pub mod proprio;
 pub mod registry;
 pub mod rlds;
+pub mod rng;
 pub mod source;
 pub mod stats;
 pub mod tfrecord;

@@ -79,11 +79,6 @@ impl OpenedDataset {
         }
     }
 
-    /// Raw episode `i` with the primary camera only ([`Frames::Primary`]).
-    pub fn raw_episode(&self, i: usize) -> Result<Episode> {
-        self.raw_episode_with(i, Frames::Primary)
-    }
-
     /// Raw episode `i` with the camera features `frames` selects.
     pub fn raw_episode_with(&self, i: usize, frames: Frames) -> Result<Episode> {
         let key = self.config.image_key.as_str();

@@ -15,6 +15,7 @@
 //! `normalize_action_and_proprio` defaults a missing mask to all true).
 
 use super::proprio::ProprioRows;
+use super::source::{Frames, OpenedDataset};
 use super::transforms::{ActionOrder, ACTION_DIM, GRIPPER_DIM};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -155,6 +156,84 @@ pub fn compute_proprio_stats(episodes: &[ProprioRows]) -> Result<DimStats> {
             .collect()
     };
     Ok(dim_stats(n, dim, col, Vec::new()))
+}
+
+/// What [`dataset_stats`] does when a dataset's registry `proprio` spec does not fit its data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProprioPolicy {
+    /// The error is the result (`videovla stats`).
+    Fail,
+    /// The statistics are written without `proprio`, with a warning (training: the policy
+    /// reads no state, so proprio statistics are informational there).
+    Skip,
+}
+
+/// Statistics of `episodes` of one dataset (their standardised actions in `order`, and the
+/// proprio when the registry entry has a spec), the one computation behind `videovla stats`
+/// and the trainer. Episodes are read without camera features (no video is decoded) and only
+/// their 7-D actions and proprio rows are kept. `progress` is called once per episode read.
+pub fn dataset_stats(
+    ds: &OpenedDataset,
+    episodes: impl IntoIterator<Item = usize>,
+    order: ActionOrder,
+    proprio: ProprioPolicy,
+    progress: &dyn Fn(),
+) -> Result<DatasetStats> {
+    let mut actions = Vec::new();
+    let mut rows: Vec<ProprioRows> = Vec::new();
+    let mut proprio_ok = ds.config.proprio.is_some();
+    for e in episodes {
+        let (raw, std) = ds.episode_with(e, Frames::None)?;
+        if proprio_ok {
+            match ds
+                .proprio(e, &raw, &std)
+                .and_then(|r| check_width(ds, e, &rows, r))
+            {
+                Ok(Some(r)) => rows.push(r),
+                Ok(None) => {}
+                Err(err) if proprio == ProprioPolicy::Skip => {
+                    tracing::warn!("no proprio statistics for `{}`: {err}", ds.name);
+                    proprio_ok = false;
+                }
+                Err(err) => return Err(err),
+            }
+        }
+        actions.push(
+            std.actions
+                .into_iter()
+                .map(|mut a| {
+                    order.apply(&mut a);
+                    a
+                })
+                .collect::<Vec<_>>(),
+        );
+        progress();
+    }
+    let mut st = compute_stats(&actions, order)
+        .map_err(|e| Error::msg(format!("dataset `{}`: {e}", ds.name)))?;
+    if proprio_ok {
+        st.proprio = Some(
+            compute_proprio_stats(&rows)
+                .map_err(|e| Error::msg(format!("{}: proprio: {e}", ds.name)))?,
+        );
+    }
+    Ok(st)
+}
+
+/// Every episode's proprio rows must be as wide as the first episode's.
+fn check_width(
+    ds: &OpenedDataset,
+    e: usize,
+    seen: &[ProprioRows],
+    rows: Option<ProprioRows>,
+) -> Result<Option<ProprioRows>> {
+    match (seen.first(), &rows) {
+        (Some(first), Some(r)) if r.dim != first.dim => Err(Error::msg(format!(
+            "dataset `{}` episode {e}: proprio has {} dims per step, episode 0 has {}",
+            ds.name, r.dim, first.dim
+        ))),
+        _ => Ok(rows),
+    }
 }
 
 impl DimStats {

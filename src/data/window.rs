@@ -44,6 +44,24 @@ impl Default for WindowSpec {
 /// The temporal compression of the causal VAE: 1 + 4k frames → 1 + k latents.
 pub const VAE_TIME_STRIDE: usize = 4;
 
+/// Validity per *latent* frame: latent 0 is pixel frame 0, latent j ≥ 1 covers pixel frames
+/// 4(j-1)+1 ..= 4j (the causal VAE's grouping); valid when all of them are real frames.
+pub fn latent_frame_mask(frame_mask: &[bool]) -> Vec<bool> {
+    let stride = VAE_TIME_STRIDE;
+    let n = (frame_mask.len().saturating_sub(1)) / stride + 1;
+    (0..n)
+        .map(|j| {
+            if j == 0 {
+                frame_mask.first().copied().unwrap_or(false)
+            } else {
+                frame_mask[(j - 1) * stride + 1..=j * stride]
+                    .iter()
+                    .all(|&m| m)
+            }
+        })
+        .collect()
+}
+
 impl WindowSpec {
     pub fn validate(&self) -> Result<()> {
         if self.num_frames == 0 || !(self.num_frames - 1).is_multiple_of(VAE_TIME_STRIDE) {
@@ -220,6 +238,13 @@ pub fn make_windows(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn latent_mask_groups_frames_as_the_causal_vae() {
+        let m = [true, true, true, true, true, true, true, false, false];
+        assert_eq!(latent_frame_mask(&m), vec![true, true, false]);
+        assert_eq!(latent_frame_mask(&[true]), vec![true]);
+    }
 
     #[test]
     fn indices_pad_at_episode_end() {

@@ -5,22 +5,36 @@
 //! Crash safety: a checkpoint is written into `RUN_DIR/.tmp-step-N-PID/`, every file and the
 //! directory fsync'd, then renamed to `step-N`; `RUN_DIR/latest` (one line, `step-N`) is replaced
 //! the same way afterwards. A crash at any point leaves `latest` naming a complete checkpoint;
-//! leftover temp directories are removed by the next run.
+//! leftover temp directories are removed by the next run. Weights with a non-finite value are
+//! never written.
 
 use super::config::TrainConfig;
+use super::metrics::Interval;
 use crate::{Error, Result};
+use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 pub const LATEST: &str = "latest";
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const STATE_FILE: &str = "trainer_state.json";
 const TMP_PREFIX: &str = ".tmp-step-";
-/// Test hook: while writing the checkpoint of this step, pause (after the weights file) and
-/// touch `RUN_DIR/.paused-in-checkpoint`, so a test can `kill -9` the process mid-write.
-pub const PAUSE_ENV: &str = "VIDEOVLA_TRAIN_PAUSE_IN_CHECKPOINT";
-pub const PAUSE_MARKER: &str = ".paused-in-checkpoint";
+
+/// Points of a checkpoint write at which a [`FaultHook`] is called.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SavePoint {
+    /// The weights file is written inside the temp directory; nothing is published yet.
+    WeightsWritten,
+    /// The checkpoint is complete and `latest` names it.
+    Published,
+}
+
+/// Fault injection for crash tests: called with (step, point) during each checkpoint write;
+/// an error stops the write (and the run) right there, leaving the files as a crash would.
+pub type FaultHook = Arc<dyn Fn(usize, SavePoint) -> Result<()> + Send + Sync>;
 
 /// Everything besides weights and optimiser moments needed to continue bit-for-bit.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -37,6 +51,9 @@ pub struct TrainerState {
     pub consecutive_nonfinite: usize,
     pub skipped_nonfinite: usize,
     pub elapsed_s: f64,
+    /// Sums of the train record being accumulated (absent in older checkpoints).
+    #[serde(default)]
+    pub interval: Interval,
     /// The recipe the run was started with (after `--set`).
     pub recipe: TrainConfig,
 }
@@ -82,15 +99,44 @@ pub fn write_durable(path: &Path, bytes: &[u8]) -> Result<()> {
 pub struct CheckpointData<'a> {
     /// videovla `config.json` text (component sources absolute).
     pub config_json: String,
-    pub model: &'a std::collections::HashMap<String, candle_core::Tensor>,
+    pub model: &'a HashMap<String, Tensor>,
     pub optimizer: &'a super::optim::AdamW,
     pub norm_stats: &'a crate::data::stats::NormStats,
     pub state: &'a TrainerState,
 }
 
-/// Writes `RUN_DIR/step-N/` atomically, points `latest` at it and prunes old checkpoints.
-pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<PathBuf> {
+/// The first (by name) tensor holding a NaN or an infinity.
+pub fn first_non_finite(tensors: &HashMap<String, Tensor>) -> Result<Option<String>> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for n in names {
+        // x - x is 0 for finite x and NaN otherwise; the sum is NaN iff one element is.
+        let t = tensors[n].to_dtype(DType::F32)?;
+        let s = (&t - &t)?.sum_all()?.to_scalar::<f32>()?;
+        if !s.is_finite() {
+            return Ok(Some(n.clone()));
+        }
+    }
+    Ok(None)
+}
+
+/// Writes `RUN_DIR/step-N/` atomically, points `latest` at it and prunes old checkpoints;
+/// refuses weights with a non-finite value (the previous checkpoint stays `latest`).
+pub fn save(
+    run_dir: &Path,
+    d: &CheckpointData,
+    keep_last: usize,
+    fault: Option<&FaultHook>,
+) -> Result<PathBuf> {
     let step = d.state.step;
+    if let Some(name) = first_non_finite(d.model)? {
+        let kept = latest(run_dir)?.map_or("no checkpoint".into(), |p| p.display().to_string());
+        return Err(Error::msg(format!(
+            "step {step}: weight `{name}` is not finite, so no checkpoint is written (the \
+             latest stays {kept}); lower optimizer.lr"
+        )));
+    }
+    let fault = |p: SavePoint| fault.map_or(Ok(()), |f| f(step, p));
     let tmp = run_dir.join(format!("{TMP_PREFIX}{step}-{}", std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
@@ -99,16 +145,7 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
     let model = tmp.join(MODEL_FILE);
     candle_core::safetensors::save(d.model, &model)?;
     fsync_file(&model)?;
-    if std::env::var(PAUSE_ENV)
-        .ok()
-        .and_then(|s| s.parse::<usize>().ok())
-        == Some(step)
-    {
-        let marker = run_dir.join(PAUSE_MARKER);
-        std::fs::write(&marker, b"").map_err(|e| Error::io(&marker, e))?;
-        tracing::warn!("{PAUSE_ENV}={step}: pausing inside the checkpoint write");
-        std::thread::sleep(std::time::Duration::from_secs(600));
-    }
+    fault(SavePoint::WeightsWritten)?;
     let opt = tmp.join(OPTIMIZER_FILE);
     d.optimizer.save(&opt)?;
     fsync_file(&opt)?;
@@ -141,6 +178,7 @@ pub fn save(run_dir: &Path, d: &CheckpointData, keep_last: usize) -> Result<Path
         format!("{}\n", step_dir_name(step)).as_bytes(),
     )?;
     prune(run_dir, keep_last)?;
+    fault(SavePoint::Published)?;
     Ok(dst)
 }
 
@@ -184,7 +222,7 @@ pub fn remove_stale_temps(run_dir: &Path) -> Result<()> {
     for e in std::fs::read_dir(run_dir).map_err(|e| Error::io(run_dir, e))? {
         let e = e.map_err(|e| Error::io(run_dir, e))?;
         let name = e.file_name().to_string_lossy().into_owned();
-        if name.starts_with(TMP_PREFIX) || name == PAUSE_MARKER {
+        if name.starts_with(TMP_PREFIX) {
             tracing::info!("removing the incomplete checkpoint {}", e.path().display());
             let p = e.path();
             if p.is_dir() {
@@ -237,5 +275,67 @@ mod tests {
         remove_stale_temps(d.path()).unwrap();
         assert!(!d.path().join(".tmp-step-11-1").exists());
         assert_eq!(latest(d.path()).unwrap(), Some(d.path().join("step-10")));
+    }
+
+    #[test]
+    fn non_finite_tensors_are_found() {
+        let dev = candle_core::Device::Cpu;
+        let mut t = HashMap::new();
+        t.insert("a".to_string(), Tensor::new(&[1f32, 1e30], &dev).unwrap());
+        assert_eq!(first_non_finite(&t).unwrap(), None);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            t.insert("b".to_string(), Tensor::new(&[0f32, bad], &dev).unwrap());
+            assert_eq!(first_non_finite(&t).unwrap().as_deref(), Some("b"), "{bad}");
+        }
+    }
+
+    #[test]
+    fn non_finite_weights_are_not_checkpointed() {
+        use crate::train::optim::{AdamW, AdamWParams};
+        let d = tempfile::tempdir().unwrap();
+        let dev = candle_core::Device::Cpu;
+        let opt = AdamW::new(
+            vec![],
+            AdamWParams {
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+                weight_decay: 0.0,
+            },
+        )
+        .unwrap();
+        let mut state = TrainerState {
+            step: 1,
+            samples_drawn: 0,
+            seed: 0,
+            consecutive_nonfinite: 0,
+            skipped_nonfinite: 0,
+            elapsed_s: 0.0,
+            interval: Interval::default(),
+            recipe: TrainConfig::load("demo", &[]).unwrap(),
+        };
+        let stats = crate::data::stats::NormStats::new();
+        let mut model = HashMap::new();
+        model.insert("w".to_string(), Tensor::new(&[1f32, 2.0], &dev).unwrap());
+        let save_at = |model: &HashMap<String, Tensor>, state: &TrainerState| {
+            let data = CheckpointData {
+                config_json: "{}".into(),
+                model,
+                optimizer: &opt,
+                norm_stats: &stats,
+                state,
+            };
+            save(d.path(), &data, 0, None)
+        };
+        save_at(&model, &state).unwrap();
+        state.step = 2;
+        model.insert(
+            "w".to_string(),
+            Tensor::new(&[1f32, f32::NAN], &dev).unwrap(),
+        );
+        let e = save_at(&model, &state).unwrap_err().to_string();
+        assert!(e.contains("step 2") && e.contains("`w`"), "{e}");
+        assert_eq!(latest(d.path()).unwrap(), Some(d.path().join("step-1")));
+        assert!(!d.path().join("step-2").exists());
     }
 }

@@ -10,6 +10,7 @@
 //! `--set config.model.attention=causal` works on a recipe that says `"config": "tiny"`).
 
 use crate::config::Config;
+use crate::data::augment::AugmentConfig;
 use crate::data::transforms::ActionOrder;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -158,7 +159,9 @@ pub struct DataSection {
     pub window: WindowSection,
     #[serde(default)]
     pub holdout: HoldoutSection,
-    /// `norm_stats.json` to use; default: computed over the training episodes at start.
+    /// `norm_stats.json` to use: read when the file exists, else computed once over the
+    /// training episodes and written there; unset: computed at start (a resumed run reads its
+    /// checkpoint's).
     #[serde(default)]
     pub norm_stats: Option<String>,
     /// Robot id fed to the action head for every sample.
@@ -175,9 +178,14 @@ pub struct DataSection {
     /// the posterior sample is drawn fresh either way).
     #[serde(default)]
     pub memo_latents: usize,
-    /// T5 embedding cache directory (one file per instruction; default: in memory only).
+    /// T5 embedding cache directory (one file per instruction, encoded the first time a batch
+    /// needs it; default `RUN_DIR/text-cache`).
     #[serde(default)]
     pub text_cache: Option<String>,
+    /// OpenVLA-style image augmentation of on-the-fly training windows (random resized crop,
+    /// colour jitter; off unless `augment.enabled`). Validation windows are never augmented.
+    #[serde(default)]
+    pub augment: AugmentConfig,
     /// A `videovla preprocess` cache directory: training windows (their VAE posterior, T5
     /// embedding and actions) come from it instead of being encoded on the fly; its VAE, T5,
     /// window and norm stats must match the recipe. Validation stays on the fly.
@@ -595,6 +603,18 @@ impl TrainConfig {
                 return Err(Error::field(k, 0, ">= 1"));
             }
         }
+        self.data.augment.validate().map_err(|e| match e {
+            Error::ConfigField {
+                field,
+                value,
+                expected,
+            } => Error::ConfigField {
+                field: format!("data.{field}"),
+                value,
+                expected,
+            },
+            e => e,
+        })?;
         if let Some(c) = self.clip_grad_norm {
             if !(c.is_finite() && c > 0.0) {
                 return Err(Error::field(

@@ -1,16 +1,30 @@
-//! `videovla train`: the training loop of issue 6 (see `trainer`), its recipe (`config`),
-//! trainable/frozen parameters behind one `VarBuilder` (`params`), AdamW + clipping +
-//! accumulation (`optim`), the LR schedule (`lr`), atomic checkpoints (`checkpoint`),
-//! `metrics.jsonl` (`metrics`) and `loss.png` (`plot`).
+//! `videovla train`: the training loop (`trainer`) as a pipeline of small parts — the recipe
+//! (`config`), the datasets and their split (`datasets`, `split`), training windows
+//! (`source`: on the fly or from the latent cache, `latent_source`), lazily encoded
+//! instructions (`text`), batches (`batch`), the objective (`engine`), one optimiser step
+//! (`step`, shared with `videovla bench train`), validation (`eval`), trainable/frozen
+//! parameters (`params`), AdamW + clipping + accumulation (`optim`), the LR schedule (`lr`),
+//! atomic checkpoints (`checkpoint`), `metrics.jsonl` (`metrics`) and `loss.png` (`plot`).
 
+pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod datasets;
+pub mod engine;
+pub mod eval;
+pub mod latent_source;
 pub mod lr;
 pub mod merge;
 pub mod metrics;
 pub mod optim;
 pub mod params;
 pub mod plot;
+pub mod seed;
+pub mod setup;
+pub mod source;
+pub mod split;
+pub mod step;
+pub mod text;
 pub mod trainer;
 
 pub use config::TrainConfig;

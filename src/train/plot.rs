@@ -1,6 +1,7 @@
 //! `loss.png`: a small line chart (log-scale y) of the training and validation losses, drawn
 //! with the `image` crate and the 8x8 bitmap font of the contact sheets.
 
+use super::metrics::{MetricsLog, TrainRecord, ValRecord};
 use crate::video::draw_text;
 use crate::Result;
 use image::{Rgb, RgbImage};
@@ -180,6 +181,55 @@ pub fn render(title: &str, xlabel: &str, series: &[Series]) -> RgbImage {
 pub fn write(path: &Path, title: &str, xlabel: &str, series: &[Series]) -> Result<()> {
     let img = render(title, xlabel, series);
     crate::video::write_atomic(path, &crate::video::png_bytes(&img)?)
+}
+
+/// `RUN_DIR/loss.png` from the run's `metrics.jsonl`.
+pub fn write_run_plot(run_dir: &Path, log: &MetricsLog, name: &str) -> Result<()> {
+    let (t, v) = log.read()?;
+    let train = |f: fn(&TrainRecord) -> f64| t.iter().map(|r| (r.step as f64, f(r))).collect();
+    let val = |f: fn(&ValRecord) -> Option<f64>| {
+        v.iter()
+            .filter_map(|r| f(r).map(|m| (r.step as f64, m)))
+            .collect()
+    };
+    let series = [
+        Series {
+            label: "train total",
+            points: train(|r| r.loss),
+            color: COLORS[0],
+        },
+        Series {
+            label: "train video",
+            points: train(|r| r.video_loss),
+            color: COLORS[1],
+        },
+        Series {
+            label: "train action",
+            points: train(|r| r.action_loss),
+            color: COLORS[2],
+        },
+        Series {
+            label: "val total",
+            points: val(|r| Some(r.val_loss)),
+            color: COLORS[3],
+        },
+        Series {
+            label: "open-loop MSE",
+            points: val(|r| r.open_loop_mse),
+            color: COLORS[4],
+        },
+        Series {
+            label: "mean-act MSE",
+            points: val(|r| r.mean_action_mse),
+            color: COLORS[5],
+        },
+    ];
+    write(
+        &run_dir.join("loss.png"),
+        &format!("videovla train: {name}"),
+        "optimizer step",
+        &series,
+    )
 }
 
 #[cfg(test)]
