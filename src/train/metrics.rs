@@ -321,7 +321,10 @@ mod tests {
         log.append(&t).unwrap();
         log.append(&val(f64::NAN)).unwrap();
         let text = std::fs::read_to_string(d.path().join("metrics.jsonl")).unwrap();
-        assert!(!text.contains("null"), "{text}");
+        assert!(
+            text.contains(r#""loss":"NaN""#) && text.contains(r#""val_video_loss":"inf""#),
+            "{text}"
+        );
         let (tr, vr) = log.read().unwrap();
         assert!(
             tr[0].loss.is_nan() && tr[0].grad_norm == f64::INFINITY,
