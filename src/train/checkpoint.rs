@@ -110,9 +110,9 @@ pub fn first_non_finite(tensors: &HashMap<String, Tensor>) -> Result<Option<Stri
     let mut names: Vec<&String> = tensors.keys().collect();
     names.sort();
     for n in names {
-        // x - x is 0 for finite x and NaN otherwise; the sum is NaN iff one element is.
+        // 0 · x is 0 for finite x and NaN otherwise; the sum is NaN iff one product is.
         let t = tensors[n].to_dtype(DType::F32)?;
-        let s = (&t - &t)?.sum_all()?.to_scalar::<f32>()?;
+        let s = (t * 0.0)?.sum_all()?.to_scalar::<f32>()?;
         if !s.is_finite() {
             return Ok(Some(n.clone()));
         }

@@ -194,9 +194,14 @@ impl Interval {
         self.steps += 1;
     }
 
-    /// The record of optimiser step `step` (means over the applied steps), resetting the sums.
+    /// The record of optimiser step `step` (means over the applied steps; NaN when every step
+    /// of the interval was skipped), resetting the sums.
     pub fn take(&mut self, step: usize, lr: f64, skipped_steps: usize) -> TrainRecord {
-        let n = self.steps.max(1) as f64;
+        let n = if self.steps == 0 {
+            f64::NAN
+        } else {
+            self.steps as f64
+        };
         let rec = TrainRecord {
             kind: "train".into(),
             step,
@@ -367,5 +372,8 @@ mod tests {
         let r = i.take(2, 0.1, 1);
         assert_eq!((r.loss, r.grad_norm, r.skipped_steps), (2.0, 2.0, 1));
         assert_eq!(i, Interval::default());
+        // An interval of skipped steps only has no mean loss (not 0).
+        let r = i.take(3, 0.1, 2);
+        assert!(r.loss.is_nan() && r.grad_norm.is_nan(), "{r:?}");
     }
 }
