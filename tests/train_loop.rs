@@ -79,7 +79,9 @@ fn train_here(
 
 /// A run that must fail where it was told to.
 fn fails_at(r: videovla::Result<videovla::train::TrainSummary>, point: SavePoint) {
-    let e = r.expect_err("the injected failure stops the run").to_string();
+    let e = r
+        .expect_err("the injected failure stops the run")
+        .to_string();
     assert!(e.contains(&format!("injected failure at {point:?}")), "{e}");
 }
 
