@@ -8,10 +8,10 @@
 //! (49x3x256x256 f32 = 38.5 MB per window at the default spec).
 
 use super::augment::{augment_windows, AugmentConfig};
-pub use super::rng::Rng;
 use super::source::OpenedDataset;
 use super::stats::NormStats;
 use super::window::{make_windows, Window, WindowSpec};
+use crate::util::rng::SplitMix64;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
@@ -80,7 +80,7 @@ struct Job {
 /// Plans job k from the seed: dataset by weight, then the next episode of that dataset's
 /// shuffled epoch order.
 struct Planner {
-    rng: Rng,
+    rng: SplitMix64,
     weights: Vec<f64>,
     orders: Vec<Vec<usize>>,
     cursors: Vec<usize>,
@@ -89,7 +89,7 @@ struct Planner {
 impl Planner {
     fn new(seed: u64, sizes: &[usize], weights: &[f64]) -> Self {
         Self {
-            rng: Rng::new(seed),
+            rng: SplitMix64::new(seed),
             weights: weights.to_vec(),
             orders: sizes.iter().map(|_| Vec::new()).collect(),
             cursors: sizes.to_vec(),
@@ -119,7 +119,7 @@ fn starts(n: usize, k: usize, seed: u64) -> Vec<usize> {
     if k == 0 {
         return (0..n).collect();
     }
-    let mut r = Rng::new(seed);
+    let mut r = SplitMix64::new(seed);
     (0..k).map(|_| r.below(n)).collect()
 }
 
@@ -321,7 +321,7 @@ mod tests {
         assert_eq!(pick_weighted(&w, 0.999_999), Some(2));
         assert_eq!(pick_weighted(&[0.0, 0.0], 0.5), None);
         assert_eq!(pick_weighted(&[2.0, 0.0], 0.9999), Some(0));
-        let mut r = Rng::new(3);
+        let mut r = SplitMix64::new(3);
         let n = 20_000;
         let hits = (0..n)
             .filter(|_| pick_weighted(&w, r.f64()) == Some(2))

@@ -7,6 +7,7 @@ use super::config::TrainConfig;
 use super::seed::{self, mix};
 use super::split::{split_episodes, Holdout};
 use crate::data::loader::pick_weighted;
+use crate::data::open::open_dataset;
 use crate::data::registry::Registry;
 use crate::data::rlds::{Episode, ReadOptions};
 use crate::data::source::OpenedDataset;
@@ -15,7 +16,7 @@ use crate::data::stats::{
 };
 use crate::data::transforms::StdEpisode;
 use crate::data::window::{make_windows, Window, WindowSpec};
-use crate::diffusion::noise::Rng;
+use crate::util::rng::Rng;
 use crate::{Error, Result};
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -113,10 +114,7 @@ impl Datasets {
     /// Opens and splits the datasets; the statistics come from `saved` (a resumed checkpoint's
     /// `norm_stats.json`), else [`resolve_stats`].
     pub fn open(r: &TrainConfig, saved: Option<&Path>) -> Result<Self> {
-        let registry = match &r.data.registry {
-            Some(p) => Registry::with_file(Path::new(p))?,
-            None => Registry::builtin(),
-        };
+        let registry = Registry::load(r.data.registry.as_deref().map(Path::new))?;
         let entries = r
             .data
             .datasets
@@ -126,10 +124,7 @@ impl Datasets {
         let mut sets = Vec::new();
         for (i, (d, val_only)) in entries.enumerate() {
             let dir = PathBuf::from(d.path.as_deref().unwrap_or(&r.data.root));
-            let ds = OpenedDataset::open(&dir, &d.name, &registry, ReadOptions::default())
-                .map_err(|e| {
-                    Error::msg(format!("opening {} as `{}`: {e}", dir.display(), d.name))
-                })?;
+            let ds = open_dataset(&dir, &d.name, &registry, ReadOptions::default())?;
             let n = ds.num_episodes();
             if n == 0 {
                 return Err(Error::msg(format!("dataset `{}` has no episodes", d.name)));

@@ -13,7 +13,7 @@ use crate::data::latent_cache::{component_fingerprint, sha256_hex, LatentCache, 
 use crate::data::loader::pick_weighted;
 use crate::data::stats::NormStats;
 use crate::data::window::WindowSpec;
-use crate::diffusion::noise::Rng;
+use crate::util::rng::Rng;
 use crate::{Error, Result};
 use candle_core::Device;
 use std::collections::BTreeSet;

@@ -4,12 +4,12 @@
 
 use super::config::{InitFrom, Precision, SyncArg, TrainConfig};
 use super::params::fresh_tensor;
+use crate::bundle::{resolve_source, Component};
 use crate::config::Config;
 use crate::diffusion::{TimestepSync, TrainingObjective};
 use crate::models::transformer::{
     expected_shapes, load::read_state_dict, load::validate_and_fill, LoadOptions, Objective,
 };
-use crate::pipeline::bundle::{resolve_source, Component};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;

@@ -1,7 +1,7 @@
 //! The train / held-out split of one dataset's episodes (`data.holdout`): a whole
 //! validation-only dataset, explicit episode indices, or a seeded fraction.
 
-use crate::data::rng::Rng;
+use crate::util::rng::SplitMix64;
 use crate::{Error, Result};
 
 /// Episode indices of one dataset, disjoint and together `0..n`.
@@ -40,7 +40,7 @@ pub fn split_episodes(name: &str, n: usize, holdout: Holdout) -> Result<Split> {
         Holdout::Fraction { fraction, seed } => {
             let k = ((fraction * n as f64).ceil() as usize).min(n.saturating_sub(1));
             let mut o: Vec<usize> = (0..n).collect();
-            Rng::new(seed).shuffle(&mut o);
+            SplitMix64::new(seed).shuffle(&mut o);
             let mut h = o[..k].to_vec();
             h.sort();
             h

@@ -28,8 +28,8 @@ use super::setup::{self, Components};
 use super::source::{OnTheFly, WindowSource};
 use super::step::{self, StepOptions, StepOutcome};
 use super::text::TextEmbeddings;
+use crate::bundle::NORM_STATS_FILE;
 use crate::models::vae::{AutoencoderKLCogVideoX, VaeParts};
-use crate::pipeline::bundle::NORM_STATS_FILE;
 use crate::{Error, Result};
 use candle_core::{DType, Device};
 use std::collections::HashMap;
@@ -252,7 +252,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
     };
     let log = MetricsLog::open(run_dir, resume_from.as_ref().map(|_| state.step))?;
     let recipe_path = run_dir.join("recipe.json");
-    crate::video::write_atomic(&recipe_path, (r.to_json_pretty() + "\n").as_bytes())?;
+    crate::util::fs::write_atomic(&recipe_path, (r.to_json_pretty() + "\n").as_bytes())?;
     let config_json = comps.config.to_json_pretty() + "\n";
     let validation = Validation::new(&engine, &mut data, &mut text)?;
     report_latent_scale(&engine, &mut data)?;
