@@ -4,7 +4,7 @@
 //! no video is decoded and no image column is read.
 
 use super::GlobalOpts;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 use videovla::data::open::open_dataset;
