@@ -10,7 +10,7 @@
 
 use super::config::TrainConfig;
 use super::metrics::Interval;
-use crate::util::fs::{sync_dir, sync_file, write_atomic};
+use crate::util::fs::{sync_dir, sync_file, write_atomic, write_atomic_with, write_safetensors};
 use crate::{Error, Result};
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
@@ -111,12 +111,10 @@ pub fn save(
     }
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let model = tmp.join(MODEL_FILE);
-    candle_core::safetensors::save(d.model, &model)?;
-    sync_file(&model)?;
+    write_safetensors(&model, d.model)?;
     fault(SavePoint::WeightsWritten)?;
     let opt = tmp.join(OPTIMIZER_FILE);
-    d.optimizer.save(&opt)?;
-    sync_file(&opt)?;
+    write_atomic_with(&opt, |p| d.optimizer.save(p))?;
     let files = [
         (crate::bundle::CONFIG_FILE, d.config_json.clone()),
         (
