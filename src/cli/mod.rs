@@ -145,6 +145,9 @@ pub enum Command {
     /// Imagination-execution motion similarity of two videos (tracked foreground trajectories,
     /// Hungarian matching, mean cosine similarity).
     MotionSimilarity(motion_similarity::MotionSimilarityArgs),
+    /// Write a closed-loop evaluation's HTML report: success table with intervals and baselines,
+    /// and per episode the observation, the imagined future and the executed rollout.
+    Report(report::ReportArgs),
 }
 
 /// Logging to stderr: RUST_LOG wins, else -q/-v pick the level.
@@ -160,13 +163,21 @@ pub fn init_logging(g: &GlobalOpts) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(stderr_colours())
         .with_target(false)
         .try_init();
+}
+
+/// Colours only on a terminal, and never with `NO_COLOR` set to a non-empty value (no-color.org).
+fn stderr_colours() -> bool {
+    use std::io::IsTerminal;
+    std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Inspect(a) => inspect::run(&cli.global, a),
+        Command::Report(a) => report::run(&cli.global, a),
         Command::Config(a) => config::run(&cli.global, a),
         Command::Convert(a) => convert::run(&cli.global, a),
         Command::Predict(a) => predict::run(&cli.global, a),

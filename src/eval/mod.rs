@@ -4,5 +4,6 @@
 pub mod hungarian;
 pub mod klt;
 pub mod motion;
+pub mod report;
 
 pub use motion::{motion_similarity, MotionParams, MotionReport};

@@ -2,10 +2,12 @@
 //! validation (`"kind": "val"`), appended and flushed as they come; a resumed run first drops
 //! the lines past the checkpoint it resumes from, so the file always describes one history.
 
+use super::tensorboard::{EventWriter, TB_DIR};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainRecord {
@@ -53,6 +55,8 @@ fn one() -> usize {
 
 pub struct MetricsLog {
     path: PathBuf,
+    /// The same records as TensorBoard scalars (`RUN_DIR/tb/`).
+    tb: Mutex<EventWriter>,
 }
 
 impl MetricsLog {
@@ -78,7 +82,11 @@ impl MetricsLog {
         } else if resume_step.is_none() && path.is_file() {
             std::fs::remove_file(&path).map_err(|e| Error::io(&path, e))?;
         }
-        Ok(Self { path })
+        let tb = EventWriter::create(&run_dir.join(TB_DIR), resume_step.map(|s| s as u64))?;
+        Ok(Self {
+            path,
+            tb: Mutex::new(tb),
+        })
     }
 
     pub fn append<T: Serialize>(&self, rec: &T) -> Result<()> {
@@ -88,7 +96,18 @@ impl MetricsLog {
             .open(&self.path)
             .map_err(|e| Error::io(&self.path, e))?;
         let line = serde_json::to_string(rec).map_err(|e| Error::msg(e.to_string()))?;
-        writeln!(f, "{line}").map_err(|e| Error::io(&self.path, e))
+        writeln!(f, "{line}").map_err(|e| Error::io(&self.path, e))?;
+        let value = serde_json::to_value(rec).map_err(|e| Error::msg(e.to_string()))?;
+        let kind = value.get("kind").and_then(|k| k.as_str()).unwrap_or("metrics");
+        let mut tb = self.tb.lock().unwrap_or_else(|p| p.into_inner());
+        tb.record(kind, &value)
+    }
+
+    /// An image at `step` in the TensorBoard events (e.g. imagined vs real frames at validation).
+    pub fn image(&self, tag: &str, step: usize, img: &image::RgbImage) -> Result<()> {
+        let mut tb = self.tb.lock().unwrap_or_else(|p| p.into_inner());
+        tb.image(tag, step as u64, img)?;
+        tb.flush()
     }
 
     /// Every record so far (train, val), for the plot.

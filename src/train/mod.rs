@@ -10,7 +10,7 @@ pub mod merge;
 pub mod metrics;
 pub mod optim;
 pub mod params;
-pub mod plot;
+pub mod tensorboard;
 pub mod trainer;
 
 pub use config::TrainConfig;

@@ -1036,7 +1036,7 @@ struct OpenLoop {
 }
 
 fn write_plot(run_dir: &Path, log: &MetricsLog, name: &str) -> Result<()> {
-    use super::plot::{Series, COLORS};
+    use crate::video::chart::{Series, COLORS};
     let (t, v) = log.read()?;
     let series = [
         Series {
@@ -1076,7 +1076,7 @@ fn write_plot(run_dir: &Path, log: &MetricsLog, name: &str) -> Result<()> {
             color: COLORS[5],
         },
     ];
-    super::plot::write(
+    crate::video::chart::write(
         &run_dir.join("loss.png"),
         &format!("videovla train: {name}"),
         "optimizer step",

@@ -6,6 +6,7 @@
 mod av1;
 pub mod decode;
 mod mp4;
+pub mod chart;
 mod sheet;
 
 pub use self::mp4::{mp4_info, read_mp4_frames, write_mp4, Mp4Info};
