@@ -263,7 +263,7 @@ pub fn write_report(dir: &Path, page: &Path, baselines: Vec<Column>) -> Result<R
         .collect();
     let chart_img = render_bars(&format!("{name}: success per task (95% Wilson)"), &bar_refs)?;
     let chart = page_dir.join(CHART_FILE);
-    crate::video::write_atomic(&chart, &crate::video::png_bytes(&chart_img)?)?;
+    crate::util::fs::write_atomic(&chart, &crate::video::png_bytes(&chart_img)?)?;
 
     let mut missing = Vec::new();
     let (mut episodes, mut videos) = (0, 0);
@@ -317,7 +317,7 @@ pub fn write_report(dir: &Path, page: &Path, baselines: Vec<Column>) -> Result<R
         table = success_table(&cols),
         chart_src = esc(&relative(&page_dir, &chart)),
     );
-    crate::video::write_atomic(page, html.as_bytes())?;
+    crate::util::fs::write_atomic(page, html.as_bytes())?;
     Ok(ReportSummary {
         page: page.to_path_buf(),
         chart,

@@ -196,7 +196,7 @@ pub fn render_bars(title: &str, bars: &[Bar]) -> Result<RgbImage> {
 /// Renders and writes the chart atomically.
 pub fn write(path: &Path, title: &str, xlabel: &str, series: &[Series]) -> Result<()> {
     let img = render(title, xlabel, series)?;
-    crate::video::write_atomic(path, &crate::video::png_bytes(&img)?)
+    crate::util::fs::write_atomic(path, &crate::video::png_bytes(&img)?)
 }
 
 #[cfg(test)]
