@@ -16,6 +16,8 @@ fn predict(extra: &[&str], env: &[(&str, &str)]) -> std::process::Output {
             "assets/observation.png",
             "--instruction",
             "pick up the can",
+            "--unnorm-key",
+            "fractal20220817_data",
         ])
         .env_remove("RUST_LOG")
         .env_remove("NO_COLOR");
@@ -28,16 +30,30 @@ fn predict(extra: &[&str], env: &[(&str, &str)]) -> std::process::Output {
 #[test]
 fn piped_stderr_has_log_lines_and_no_escape_codes() {
     let out = predict(&[], &[]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("INFO"), "info logs expected on stderr, got: {err}");
-    assert!(!err.contains('\u{1b}'), "escape codes in piped stderr: {err:?}");
+    assert!(
+        err.contains("INFO"),
+        "info logs expected on stderr, got: {err}"
+    );
+    assert!(
+        !err.contains('\u{1b}'),
+        "escape codes in piped stderr: {err:?}"
+    );
 }
 
 #[test]
 fn quiet_leaves_only_errors() {
     let out = predict(&["-q"], &[]);
     assert!(out.status.success());
-    assert!(out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(!out.stdout.is_empty(), "the actions still go to stdout");
 }

@@ -1,7 +1,7 @@
 //! `videovla report`: the evaluation page links every episode's media by a path that exists,
 //! shows the success table with Wilson intervals and baselines, and renders in headless Chromium
-//! with its videos loaded (Chromium from Debian's package; `VIDEOVLA_REQUIRE_CHROMIUM=1`, as CI
-//! sets it, makes a missing browser a failure).
+//! with its videos loaded (Chromium from Debian's package, which .ci/run installs; under `CI` a
+//! missing browser is a failure).
 
 use image::{Rgb, RgbImage};
 use std::path::{Path, PathBuf};
@@ -81,7 +81,11 @@ fn page_links_existing_media_and_tables_intervals() {
         "--baseline",
         &format!("expert={}", expert.display()),
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let html = std::fs::read_to_string(&page).unwrap();
     let links = srcs(&html);
     // chart + 4 episodes x (observation, imagined, executed)
@@ -90,9 +94,15 @@ fn page_links_existing_media_and_tables_intervals() {
         assert!(site.join(l).is_file(), "broken link {l}");
     }
     // 3/4 -> 75% [30%, 95%]; the expert's 4/4 -> 100% [51%, 100%] (Wilson 95%).
-    assert!(html.contains("3 / 4</td><td><b>75%</b> <span class=ci>[30%, 95%]"), "{html}");
+    assert!(
+        html.contains("3 / 4</td><td><b>75%</b> <span class=ci>[30%, 95%]"),
+        "{html}"
+    );
     assert!(html.contains("4 / 4</td><td><b>100%</b> <span class=ci>[51%, 100%]"));
-    assert!(html.contains("reach the &lt;goal&gt;"), "instructions are escaped");
+    assert!(
+        html.contains("reach the &lt;goal&gt;"),
+        "instructions are escaped"
+    );
     assert!(site.join("success.png").is_file());
 }
 
@@ -111,21 +121,23 @@ fn bad_inputs_are_refused_with_what_was_found() {
 }
 
 fn chromium() -> Option<PathBuf> {
-    ["chromium", "chromium-browser", "google-chrome"].iter().find_map(|b| {
-        std::env::var_os("PATH").and_then(|p| {
-            std::env::split_paths(&p)
-                .map(|d| d.join(b))
-                .find(|c| c.is_file())
+    ["chromium", "chromium-browser", "google-chrome"]
+        .iter()
+        .find_map(|b| {
+            std::env::var_os("PATH").and_then(|p| {
+                std::env::split_paths(&p)
+                    .map(|d| d.join(b))
+                    .find(|c| c.is_file())
+            })
         })
-    })
 }
 
 #[test]
 fn page_renders_in_headless_chromium_with_videos_loaded() {
     let Some(browser) = chromium() else {
         assert!(
-            std::env::var_os("VIDEOVLA_REQUIRE_CHROMIUM").is_none(),
-            "VIDEOVLA_REQUIRE_CHROMIUM is set but no chromium is on PATH"
+            std::env::var_os("CI").is_none(),
+            "chromium is required under CI (.ci/run installs Debian's package)"
         );
         eprintln!("skipped: no chromium on PATH (apt-get install chromium)");
         return;
@@ -133,14 +145,26 @@ fn page_renders_in_headless_chromium_with_videos_loaded() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = eval_dir(tmp.path(), "videovla", &[true, false]);
     let out = report(&[dir.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let url = format!("file://{}", dir.join("report.html").display());
     let chrome = |extra: &[&str]| {
         let profile = tmp.path().join("profile");
         Command::new(&browser)
-            .args(["--headless", "--no-sandbox", "--disable-gpu", "--mute-audio"])
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--mute-audio",
+            ])
             .arg(format!("--user-data-dir={}", profile.display()))
-            .args(["--autoplay-policy=no-user-gesture-required", "--window-size=1280,1000"])
+            .args([
+                "--autoplay-policy=no-user-gesture-required",
+                "--window-size=1280,1000",
+            ])
             .args(extra)
             .arg(&url)
             .output()
@@ -148,11 +172,22 @@ fn page_renders_in_headless_chromium_with_videos_loaded() {
     };
     let shot = tmp.path().join("shot.png");
     let out = chrome(&[&format!("--screenshot={}", shot.display())]);
-    assert!(shot.is_file(), "no screenshot: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        shot.is_file(),
+        "no screenshot: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let img = image::open(&shot).unwrap().to_rgb8();
-    let non_white = img.pixels().filter(|p| p.0.iter().any(|c| *c < 200)).count();
+    let non_white = img
+        .pixels()
+        .filter(|p| p.0.iter().any(|c| *c < 200))
+        .count();
     let frac = non_white as f64 / (img.width() * img.height()) as f64;
-    assert!(frac > 0.05, "the page looks blank ({:.1}% non-white)", 100.0 * frac);
+    assert!(
+        frac > 0.05,
+        "the page looks blank ({:.1}% non-white)",
+        100.0 * frac
+    );
     let out = chrome(&["--dump-dom", "--virtual-time-budget=8000"]);
     let dom = String::from_utf8_lossy(&out.stdout);
     let ready = dom.matches("data-state=\"ready\"").count();

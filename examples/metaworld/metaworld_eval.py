@@ -18,7 +18,12 @@ policy steps. `--policy expert` queries Meta-World's scripted policy every step 
 chunking) through the same 7-D round trip: the ceiling; `--policy mean` executes the dataset's mean
 action every step (what an action-blind policy that learnt only the average would do), `--policy
 random` uniform random actions (baselines). Prints the success table, writes
-OUT/results.json and one mp4 per episode (`--videos-per-task`).
+OUT/results.json and, for the first `--videos-per-task` episodes of each task, the executed rollout
+(videos/*.mp4) and its first camera frame (observations/*.png). With `--imagine-checkpoint CKPT`
+each of those episodes also gets the future the model imagines from that frame (`videovla imagine`,
+imagined/*.mp4) and its imagination-execution motion similarity (`videovla motion-similarity`).
+`--report` then writes OUT/report.html (`videovla report`): the success table with Wilson
+intervals and, per episode, observation, imagined and executed video side by side.
 """
 
 from __future__ import annotations
@@ -28,11 +33,14 @@ import base64
 import io
 import json
 import pathlib
+import shutil
+import subprocess
 import sys
 import time
 import urllib.request
 
 import numpy as np
+from PIL import Image
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -123,6 +131,30 @@ def run_episode(env, mt1, task, placement, policy, args, ep_seed, mean_action=No
     return False, -1, len(executed), frames, executed, instr
 
 
+def videovla(args, *cmd) -> str:
+    """Runs the videovla binary (`--videovla`), returning its stdout; failures name the command."""
+    proc = subprocess.run([args.videovla, *cmd], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"videovla {' '.join(cmd)} failed:\n{proc.stderr.strip()}")
+    return proc.stdout
+
+
+def imagine(args, out: pathlib.Path, name: str, obs_png: pathlib.Path, instr: str, executed: pathlib.Path, seed: int):
+    """The imagined future from an episode's first frame, and its motion similarity to the rollout."""
+    work = out / "imagined" / name
+    cmd = ["imagine", "--checkpoint", args.imagine_checkpoint, "--image", str(obs_png), "--instruction", instr,
+           "-o", str(work), "--seed", str(seed)]
+    if args.unnorm_key:
+        cmd += ["--unnorm-key", args.unnorm_key]
+    videovla(args, *cmd)
+    mp4 = out / "imagined" / f"{name}.mp4"
+    shutil.move(str(work / "imagined.mp4"), mp4)
+    shutil.rmtree(work, ignore_errors=True)
+    sim = json.loads(videovla(args, "motion-similarity", "--imagined", str(mp4), "--executed", str(executed),
+                              "--json"))
+    return mp4, float(sim["similarity"])
+
+
 def save_mp4(path: pathlib.Path, frames, fps: float, scale: int):
     import imageio.v2 as imageio
 
@@ -159,6 +191,10 @@ def main():
     ap.add_argument("--out", default="metaworld_eval", help="output folder (results.json, videos/)")
     ap.add_argument("--videos-per-task", type=int, default=10, help="episodes per task saved as mp4")
     ap.add_argument("--video-scale", type=int, default=2, help="integer upscaling of the saved videos")
+    ap.add_argument("--imagine-checkpoint", default=None,
+                    help="checkpoint for `videovla imagine` on each saved episode's first frame (imagined/*.mp4)")
+    ap.add_argument("--videovla", default="videovla", help="the videovla binary (imagine, motion-similarity, report)")
+    ap.add_argument("--report", action="store_true", help="write OUT/report.html with `videovla report`")
     ap.add_argument("--video-fps", type=float, default=C.CONTROL_HZ / 2,
                     help="frame rate of the saved videos (default: half the 40 Hz control rate, half speed)")
     args = ap.parse_args()
@@ -167,7 +203,8 @@ def main():
 
     C.quiet_policy_warnings()
     out = pathlib.Path(args.out)
-    (out / "videos").mkdir(parents=True, exist_ok=True)
+    for sub in ("videos", "observations") + (("imagined",) if args.imagine_checkpoint else ()):
+        (out / sub).mkdir(parents=True, exist_ok=True)
     policy = ServerPolicy(args) if args.policy == "server" else None
     mean_action = None
     if args.policy == "mean":
@@ -192,11 +229,19 @@ def main():
         for e in range(args.episodes):
             ok, sstep, steps, frames, acts, instr = run_episode(
                 env, mt1, task, e, policy, args, ep_seed=args.seed * 1_000_003 + e * 1000, mean_action=mean_action)
-            eps.append({"placement": e, "success": ok, "success_step": sstep, "steps": steps, "instruction": instr,
-                        "mean_abs_action": np.abs(np.stack(acts)).mean(0).round(4).tolist()})
+            ep = {"placement": e, "success": ok, "success_step": sstep, "steps": steps, "instruction": instr,
+                  "mean_abs_action": np.abs(np.stack(acts)).mean(0).round(4).tolist()}
             if e < args.videos_per_task:
-                save_mp4(out / "videos" / f"{task}_ep{e:02d}_{'success' if ok else 'fail'}.mp4", frames,
-                         args.video_fps, args.video_scale)
+                name = f"{task}_ep{e:02d}"
+                video = out / "videos" / f"{name}_{'success' if ok else 'fail'}.mp4"
+                save_mp4(video, frames, args.video_fps, args.video_scale)
+                obs_png = out / "observations" / f"{name}.png"
+                Image.fromarray(frames[0]).save(obs_png)
+                ep.update(video=str(video.relative_to(out)), observation=str(obs_png.relative_to(out)))
+                if args.imagine_checkpoint:
+                    mp4, sim = imagine(args, out, name, obs_png, instr, video, args.seed * 1_000_003 + e * 1000)
+                    ep.update(imagined=str(mp4.relative_to(out)), motion_similarity=sim)
+            eps.append(ep)
             print(f"  {task} ep {e}: {'success' if ok else 'fail'} after {steps} steps", flush=True)
         env.close()
         n_ok = sum(x["success"] for x in eps)
@@ -226,6 +271,8 @@ def main():
         print(f"requests: {results['requests']}, latency median {results['latency_ms']['median']:.0f} ms, "
               f"p90 {results['latency_ms']['p90']:.0f} ms")
     print(f"results: {out / 'results.json'}, videos: {out / 'videos'}")
+    if args.report:
+        print(videovla(args, "report", str(out)).strip())
 
 
 if __name__ == "__main__":

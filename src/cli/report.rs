@@ -24,12 +24,14 @@ pub struct ReportArgs {
 pub fn run(_g: &GlobalOpts, a: ReportArgs) -> Result<()> {
     let mut baselines = Vec::new();
     for b in &a.baseline {
-        let Some((name, dir)) = b.split_once('=').filter(|(n, d)| !n.is_empty() && !d.is_empty())
+        let Some((name, dir)) = b
+            .split_once('=')
+            .filter(|(n, d)| !n.is_empty() && !d.is_empty())
         else {
             bail!("--baseline expects NAME=DIR (e.g. expert=eval-expert), found `{b}`");
         };
-        let results = read_results(dir.as_ref())
-            .with_context(|| format!("reading the baseline `{name}`"))?;
+        let results =
+            read_results(dir.as_ref()).with_context(|| format!("reading the baseline `{name}`"))?;
         baselines.push(Column {
             name: name.to_string(),
             results,

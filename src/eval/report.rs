@@ -208,7 +208,12 @@ fn success_table(cols: &[Column]) -> String {
     h
 }
 
-fn media(kind: &str, page_dir: &Path, path: Option<&PathBuf>, missing: &mut Vec<PathBuf>) -> String {
+fn media(
+    kind: &str,
+    page_dir: &Path,
+    path: Option<&PathBuf>,
+    missing: &mut Vec<PathBuf>,
+) -> String {
     let Some(p) = path else {
         return format!("<div class=\"media none\">no {kind}</div>");
     };
@@ -281,7 +286,9 @@ pub fn write_report(dir: &Path, page: &Path, baselines: Vec<Column>) -> Result<R
                 body,
                 "<section class=\"episode {outcome}\"><h3>placement {} · {outcome}{}</h3>",
                 ep.placement,
-                ep.steps.map(|s| format!(" · {s} steps")).unwrap_or_default()
+                ep.steps
+                    .map(|s| format!(" · {s} steps"))
+                    .unwrap_or_default()
             );
             if let Some(i) = &ep.instruction {
                 let _ = write!(body, "<p class=instr>“{}”</p>", esc(i));
@@ -305,7 +312,12 @@ pub fn write_report(dir: &Path, page: &Path, baselines: Vec<Column>) -> Result<R
     let latency = results
         .latency_ms
         .as_ref()
-        .map(|l| format!("<p>latency per request: median {:.0} ms, p90 {:.0} ms</p>", l.median, l.p90))
+        .map(|l| {
+            format!(
+                "<p>latency per request: median {:.0} ms, p90 {:.0} ms</p>",
+                l.median, l.p90
+            )
+        })
         .unwrap_or_default();
     let html = format!(
         "<!doctype html><html lang=en><head><meta charset=utf-8>\
@@ -355,7 +367,10 @@ mod tests {
         let (lo, hi) = wilson_interval(0, 10);
         assert!(lo.abs() < 1e-12 && (hi - 0.2775).abs() < 1e-4, "{lo} {hi}");
         let (lo, hi) = wilson_interval(10, 10);
-        assert!((lo - 0.7225).abs() < 1e-4 && (hi - 1.0).abs() < 1e-12, "{lo} {hi}");
+        assert!(
+            (lo - 0.7225).abs() < 1e-4 && (hi - 1.0).abs() < 1e-12,
+            "{lo} {hi}"
+        );
         let (lo, hi) = wilson_interval(5, 10);
         assert!((lo + hi - 1.0).abs() < 1e-12, "symmetric about 1/2");
         assert!((lo - 0.2366).abs() < 1e-4, "{lo}");
@@ -373,6 +388,9 @@ mod tests {
 
     #[test]
     fn text_is_escaped() {
-        assert_eq!(esc("<b>\"x\" & 'y'\u{1b}[31m"), "&lt;b&gt;&quot;x&quot; &amp; &#39;y&#39;[31m");
+        assert_eq!(
+            esc("<b>\"x\" & 'y'\u{1b}[31m"),
+            "&lt;b&gt;&quot;x&quot; &amp; &#39;y&#39;[31m"
+        );
     }
 }

@@ -52,7 +52,7 @@ impl Proto {
     }
 }
 
-/// `Event { wall_time = 1, step = 2, file_version = 3 | summary = 5 | session_log = 6 }`.
+/// `Event { wall_time = 1, step = 2, file_version = 3 | summary = 5 | session_log = 7 }`.
 fn event(step: u64, what_field: u32, what: &[u8]) -> Vec<u8> {
     let wall = SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -85,19 +85,21 @@ impl EventWriter {
     /// run continues from; TensorBoard then discards what an earlier file logged past it.
     pub fn create(dir: &Path, resume_step: Option<u64>) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
+        let now = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .unwrap_or_default();
         let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
             .map(|h| h.trim().to_string())
             .ok()
             .filter(|h| !h.is_empty() && !h.contains('/'))
             .unwrap_or_else(|| "localhost".into());
-        // One file per process, as TensorBoard's writer names them (`.{pid}` keeps two starts in
-        // the same second apart).
+        // Zero-padded seconds and nanoseconds first: TensorBoard reads a directory's event files
+        // sorted by name, so a resumed run's file must sort after the one it continues.
         let name = format!(
-            "events.out.tfevents.{}.{host}.{}.{}",
+            "events.out.tfevents.{:010}.{:09}.{host}.{}",
             now.as_secs(),
-            std::process::id(),
-            now.subsec_nanos()
+            now.subsec_nanos(),
+            std::process::id()
         );
         let path = dir.join(name);
         let file = File::create(&path).map_err(|e| Error::io(&path, e))?;
@@ -109,7 +111,7 @@ impl EventWriter {
         if let Some(step) = resume_step {
             let mut log = Proto::default();
             log.uint(1, SESSION_START);
-            w.write(&event(step + 1, 6, &log.0))?;
+            w.write(&event(step + 1, 7, &log.0))?;
         }
         w.flush()?;
         Ok(w)
@@ -211,14 +213,24 @@ mod tests {
     fn file_starts_with_the_version_event_and_frames_each_scalar() {
         let dir = tempfile::tempdir().unwrap();
         let mut w = EventWriter::create(dir.path(), None).unwrap();
-        w.record("train", &serde_json::json!({"step": 7, "loss": 0.5, "kind": "train"}))
-            .unwrap();
+        w.record(
+            "train",
+            &serde_json::json!({"step": 7, "loss": 0.5, "kind": "train"}),
+        )
+        .unwrap();
         let path = w.path().to_path_buf();
         drop(w);
         let recs = records(&std::fs::read(&path).unwrap());
         assert_eq!(recs.len(), 2);
-        assert!(recs[0].windows(FILE_VERSION.len()).any(|w| w == FILE_VERSION.as_bytes()));
+        assert!(recs[0]
+            .windows(FILE_VERSION.len())
+            .any(|w| w == FILE_VERSION.as_bytes()));
         assert!(recs[1].windows(10).any(|w| w == b"train/loss"));
-        assert!(path.file_name().unwrap().to_str().unwrap().contains("tfevents"));
+        assert!(path
+            .file_name()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .contains("tfevents"));
     }
 }

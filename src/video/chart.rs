@@ -102,9 +102,9 @@ pub fn render(title: &str, xlabel: &str, series: &[Series]) -> Result<RgbImage> 
             let drawn = chart
                 .draw_series(LineSeries::new(p.iter().copied(), color.stroke_width(2)))
                 .map_err(draw_err("a curve"))?;
-            drawn
-                .label(s.label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3)));
+            drawn.label(s.label).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3))
+            });
             if p.len() <= MARKER_MAX_POINTS {
                 chart
                     .draw_series(p.iter().map(|&xy| Circle::new(xy, 4, color.filled())))
@@ -211,7 +211,9 @@ mod tests {
     fn curves_points_and_text_are_drawn() {
         let train = Series {
             label: "train",
-            points: (0..50).map(|i| (i as f64, 1.0 / (1.0 + i as f64))).collect(),
+            points: (0..50)
+                .map(|i| (i as f64, 1.0 / (1.0 + i as f64)))
+                .collect(),
             color: COLORS[0],
         };
         let val = Series {
@@ -232,8 +234,16 @@ mod tests {
     #[test]
     fn bars_are_as_tall_as_their_rate() {
         let bars = [
-            Bar { label: "a", rate: 0.9, interval: (0.8, 0.95) },
-            Bar { label: "b", rate: 0.1, interval: (0.05, 0.2) },
+            Bar {
+                label: "a",
+                rate: 0.9,
+                interval: (0.8, 0.95),
+            },
+            Bar {
+                label: "b",
+                rate: 0.1,
+                interval: (0.05, 0.2),
+            },
         ];
         let img = render_bars("success", &bars).unwrap();
         assert!(count(&img, COLORS[0]) > 5 * count(&img, COLORS[1]));

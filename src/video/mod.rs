@@ -5,9 +5,9 @@
 #[cfg(feature = "av1")]
 mod av1;
 mod avc;
+pub mod chart;
 pub mod decode;
 mod mp4;
-pub mod chart;
 mod sheet;
 mod yuv;
 
