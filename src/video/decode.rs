@@ -555,6 +555,26 @@ mod tests {
         assert!(t.frames(5, 20).is_err());
     }
 
+    #[test]
+    fn noisy_frames_round_trip_without_skipped_pictures() {
+        // Noise is what an untrained model imagines; the encoder's rate control used to skip
+        // one of these frames and write an empty sample.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("noise.mp4");
+        let mut rng = crate::util::rng::SplitMix64::new(7);
+        let frames: Vec<RgbImage> = (0..9)
+            .map(|_| {
+                RgbImage::from_fn(64, 64, |_, _| {
+                    let v = rng.next_u64();
+                    image::Rgb([v as u8, (v >> 8) as u8, (v >> 16) as u8])
+                })
+            })
+            .collect();
+        crate::video::write_mp4(&p, &frames, 8.0).unwrap();
+        let back = read_mp4_frames(&p).unwrap();
+        assert_eq!(back.len(), 9);
+    }
+
     fn bmff(cc: &[u8; 4], payload: &[u8]) -> Vec<u8> {
         let mut b = ((BOX_HEADER + payload.len()) as u32).to_be_bytes().to_vec();
         b.extend_from_slice(cc);

@@ -80,6 +80,9 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
     let config = EncoderConfig::new()
         .max_frame_rate(FrameRate::from_hz(fps as f32))
         .rate_control_mode(RateControlMode::Quality)
+        // openh264 skips frames it cannot fit its rate budget (noisy imagined frames do), which
+        // would leave empty samples that no decoder turns into pictures.
+        .skip_frames(false)
         .qp(QpRange::new(QP_MIN, QP_MAX))
         .intra_frame_period(IntraFramePeriod::from_num_frames(
             (fps * KEYFRAME_SECONDS).ceil().max(1.0) as u32,
@@ -110,6 +113,13 @@ pub fn write_mp4(path: &Path, frames: &[RgbImage], fps: f64) -> Result<()> {
                     avcc.extend_from_slice(nal);
                 }
             }
+        }
+        if avcc.is_empty() {
+            return Err(Error::msg(format!(
+                "H.264 encoder produced no picture for frame {} of {}",
+                samples.len(),
+                frames.len()
+            )));
         }
         samples.push((avcc, sync));
     }
