@@ -17,6 +17,7 @@ const USER: &[&str] = &[
     "train",
     "merge-lora",
     "motion-similarity",
+    "report",
 ];
 const DEVELOPER: &[&str] = &["component", "tokenize", "encode-text", "schedule", "bench"];
 

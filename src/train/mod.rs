@@ -4,7 +4,8 @@
 //! instructions (`text`), batches (`batch`), the objective (`engine`), one optimiser step
 //! (`step`, shared with `videovla bench train`), validation (`eval`), trainable/frozen
 //! parameters (`params`), AdamW + clipping + accumulation (`optim`), the LR schedule (`lr`),
-//! atomic checkpoints (`checkpoint`), `metrics.jsonl` (`metrics`) and `loss.png` (`plot`).
+//! atomic checkpoints (`checkpoint`), `metrics.jsonl` (`metrics`) with its TensorBoard twin
+//! (`tensorboard`) and `loss.png` (`plot`).
 
 pub mod batch;
 pub mod checkpoint;
@@ -24,6 +25,7 @@ pub mod setup;
 pub mod source;
 pub mod split;
 pub mod step;
+pub mod tensorboard;
 pub mod text;
 pub mod trainer;
 

@@ -5,6 +5,7 @@
 #[cfg(feature = "av1")]
 mod av1;
 mod avc;
+pub mod chart;
 pub mod decode;
 mod mp4;
 mod sheet;
