@@ -9,7 +9,7 @@ use super::seed::{self, mix};
 use super::step::MicroLoss;
 use crate::diffusion::{NoiseSource, Prediction, TrainingObjective};
 use crate::models::transformer::{DitInputs, Objective, Transformer};
-use crate::models::vae::{AutoencoderKLCogVideoX, DiagonalGaussian};
+use crate::models::vae::{to_dit_latents, AutoencoderKLCogVideoX, DiagonalGaussian};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
@@ -37,7 +37,7 @@ pub fn mean_f64(t: &Tensor) -> Result<f64> {
 
 /// `[B, C, F, h, w]` → `[B, F, C, h, w]` in f32, times the VAE scaling factor.
 fn scaled(z: &Tensor, scaling: f64) -> Result<Tensor> {
-    Ok((z.to_dtype(DType::F32)? * scaling)?.permute((0, 2, 1, 3, 4))?)
+    Ok(to_dit_latents(z, scaling)?)
 }
 
 impl Engine<'_> {

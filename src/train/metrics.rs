@@ -266,7 +266,10 @@ impl MetricsLog {
         let line = serde_json::to_string(rec).map_err(|e| Error::msg(e.to_string()))?;
         writeln!(f, "{line}").map_err(|e| Error::io(&self.path, e))?;
         let value = serde_json::to_value(rec).map_err(|e| Error::msg(e.to_string()))?;
-        let kind = value.get("kind").and_then(|k| k.as_str()).unwrap_or("metrics");
+        let kind = value
+            .get("kind")
+            .and_then(|k| k.as_str())
+            .unwrap_or("metrics");
         let mut tb = self.tb.lock().unwrap_or_else(|p| p.into_inner());
         tb.record(kind, &value)
     }
