@@ -40,7 +40,7 @@ fn train_args(dir: &Path) -> Vec<String> {
         "checkpoint.keep_last=2",
         "log_every=1",
         "batch_size=1",
-        "validation.every=1",
+        "validation.every=100",
         "validation.batches=1",
         "validation.open_loop_windows=1",
         "validation.open_loop_samples=1",
@@ -69,7 +69,7 @@ fn a_diverging_run_stops_naming_the_step_and_keeps_a_finite_checkpoint() {
     // The log reads back, non-finite values included.
     let (t, v) = videovla::train::metrics::read_metrics(&dir.join("metrics.jsonl"))
         .unwrap_or_else(|e| panic!("metrics.jsonl does not read back: {e}"));
-    assert!(!t.is_empty() && !v.is_empty(), "{t:?} {v:?}");
+    assert!(!t.is_empty(), "{t:?} {v:?}");
 
     // Every checkpoint left holds finite weights, and none was written after a skipped step.
     let latest = videovla::train::checkpoint::latest(&dir)
@@ -93,6 +93,25 @@ fn a_diverging_run_stops_naming_the_step_and_keeps_a_finite_checkpoint() {
     assert!(!o.status.success(), "{e}");
     assert!(
         e.contains("non-finite") && !e.contains("metrics.jsonl"),
+        "{e}"
+    );
+}
+
+#[test]
+fn validation_of_diverged_weights_stops_naming_the_step_and_the_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let mut args = train_args(&dir);
+    for a in args.iter_mut() {
+        if a == "validation.every=100" {
+            *a = "validation.every=1".into();
+        }
+    }
+    let o = run(&args);
+    let e = stderr(&o);
+    assert!(!o.status.success(), "a diverged validation succeeded:\n{e}");
+    assert!(
+        e.contains("step 1: validation") && e.contains("non-finite"),
         "{e}"
     );
 }

@@ -152,7 +152,8 @@ def imagine(args, out: pathlib.Path, name: str, obs_png: pathlib.Path, instr: st
     shutil.rmtree(work, ignore_errors=True)
     sim = json.loads(videovla(args, "motion-similarity", "--imagined", str(mp4), "--executed", str(executed),
                               "--json"))
-    return mp4, float(sim["similarity"])
+    # null when neither video has moving foreground tracks.
+    return mp4, (None if sim.get("similarity") is None else float(sim["similarity"]))
 
 
 def save_mp4(path: pathlib.Path, frames, fps: float, scale: int):

@@ -345,7 +345,7 @@ tr.total{font-weight:bold;background:#f4f4f4}.ci{color:#777;font-size:90%}\
 .chart{max-width:720px;display:block}.episodes{display:flex;flex-wrap:wrap;gap:12px}\
 .episode{border:2px solid #ccc;border-radius:6px;padding:6px 10px}.episode.success{border-color:#2ca02c}\
 .episode.fail{border-color:#d62728}.row{display:flex;gap:8px}figure{margin:0}\
-img,video{width:192px;height:192px;object-fit:contain;background:#000;image-rendering:pixelated}\
+figure img,figure video{width:192px;height:192px;object-fit:contain;background:#000;image-rendering:pixelated}\
 .media.none{width:192px;height:192px;display:flex;align-items:center;justify-content:center;background:#eee;color:#777}\
 h3{margin:4px 0;font-size:100%}.instr{margin:2px 0;font-style:italic}";
 
