@@ -46,6 +46,23 @@ fn register_font() {
     });
 }
 
+/// A tick label with at most three significant digits (a log axis's ticks are not round in f64).
+fn fmt_tick(v: f64) -> String {
+    if v == 0.0 {
+        return "0".into();
+    }
+    if v.abs() >= 1e4 || v.abs() < 1e-2 {
+        return format!("{v:.1e}");
+    }
+    let digits = (2 - v.abs().log10().floor() as i32).max(0) as usize;
+    let s = format!("{v:.digits$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
 fn draw_err<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> Error + '_ {
     move |e| Error::msg(format!("drawing {what}: {e:?}"))
 }
@@ -87,13 +104,15 @@ pub fn render(title: &str, xlabel: &str, series: &[Series]) -> Result<RgbImage> 
             .caption(title, (FONT, 20))
             .margin(12)
             .x_label_area_size(40)
-            .y_label_area_size(70)
+            .y_label_area_size(80)
             .build_cartesian_2d(x0..x1, (y0 / 1.2..y1 * 1.2).log_scale())
             .map_err(draw_err("the chart axes"))?;
         chart
             .configure_mesh()
             .x_desc(xlabel)
             .y_desc("loss (log scale)")
+            .x_label_formatter(&|v| fmt_tick(*v))
+            .y_label_formatter(&|v| fmt_tick(*v))
             .label_style((FONT, 13))
             .draw()
             .map_err(draw_err("the chart grid"))?;
@@ -229,6 +248,16 @@ mod tests {
         let blank = render("", "", &[]).unwrap();
         let dark = |img: &RgbImage| img.pixels().filter(|p| p.0[0] < 100).count();
         assert!(dark(&text) > dark(&blank), "the title's glyphs are drawn");
+    }
+
+    #[test]
+    fn ticks_have_three_significant_digits() {
+        assert_eq!(fmt_tick(0.700_000_000_000_1), "0.7");
+        assert_eq!(fmt_tick(0.300_000_000_000_04), "0.3");
+        assert_eq!(fmt_tick(2.5), "2.5");
+        assert_eq!(fmt_tick(1200.0), "1200");
+        assert_eq!(fmt_tick(0.123_456), "0.123");
+        assert_eq!(fmt_tick(0.001), "1.0e-3");
     }
 
     #[test]
