@@ -6,32 +6,13 @@
 
 mod common;
 
-use common::{stderr, stdout, videovla};
+use common::{asset, copy_dir, stderr, stdout, videovla};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 const PROMPT: &str = "pick up the coke can";
-
-fn asset(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("assets")
-        .join(rel)
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let p = e.unwrap().path();
-        let t = dst.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &t);
-        } else {
-            std::fs::copy(&p, &t).unwrap();
-        }
-    }
-}
 
 /// The tiny bundle with `model.<key> = value`.
 fn ablation(dir: &Path, key: &str, value: &str) -> PathBuf {

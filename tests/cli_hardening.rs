@@ -5,28 +5,9 @@
 
 mod common;
 
-use common::{fixture, stderr, stdout, videovla};
+use common::{asset, copy_dir, fixture, stderr, stdout, videovla};
 use std::path::{Path, PathBuf};
 use std::process::Output;
-
-fn asset(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("assets")
-        .join(rel)
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let p = e.unwrap().path();
-        let t = dst.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &t);
-        } else {
-            std::fs::copy(&p, &t).unwrap();
-        }
-    }
-}
 
 /// A copy of the tiny bundle at `dir/name`.
 fn tiny_copy(dir: &Path, name: &str) -> PathBuf {
