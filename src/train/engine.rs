@@ -35,11 +35,6 @@ pub fn mean_f64(t: &Tensor) -> Result<f64> {
     scalar(&t.to_dtype(DType::F32)?.mean_all()?)
 }
 
-/// `[B, C, F, h, w]` → `[B, F, C, h, w]` in f32, times the VAE scaling factor.
-fn scaled(z: &Tensor, scaling: f64) -> Result<Tensor> {
-    Ok(to_dit_latents(z, scaling)?)
-}
-
 impl Engine<'_> {
     /// The DiT over the current parameters.
     pub fn model(&self) -> Result<Transformer> {
@@ -59,7 +54,7 @@ impl Engine<'_> {
             .permute((0, 2, 1, 3, 4))?
             .to_dtype(self.vae.dtype())?;
         let z = self.vae.encode(&x)?.sample(seed)?;
-        scaled(&z, self.r.config.vae.scaling_factor)
+        Ok(to_dit_latents(&z, self.r.config.vae.scaling_factor)?)
     }
 
     fn draw(&self, post: &DiagonalGaussian, seed: u64) -> Result<Tensor> {
@@ -73,7 +68,10 @@ impl Engine<'_> {
     /// `[B, F, C, h, w]`: the rule of [`Self::encode_video`] without the encoder.
     fn scaled_draw(&self, moments: &Tensor, seed: u64) -> Result<Tensor> {
         let post = DiagonalGaussian::from_moments(moments)?;
-        scaled(&self.draw(&post, seed)?, self.r.config.vae.scaling_factor)
+        Ok(to_dit_latents(
+            &self.draw(&post, seed)?,
+            self.r.config.vae.scaling_factor,
+        )?)
     }
 
     /// Posterior sample x scaling of each window's frames, `[B, F', C, h, w]`. The frozen
@@ -102,7 +100,10 @@ impl Engine<'_> {
             ms.push(m);
         }
         let post = DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
-        scaled(&self.draw(&post, seed)?, self.r.config.vae.scaling_factor)
+        Ok(to_dit_latents(
+            &self.draw(&post, seed)?,
+            self.r.config.vae.scaling_factor,
+        )?)
     }
 
     /// Loss of one batch with every draw from `seed` (`train`: text dropout, observation noise

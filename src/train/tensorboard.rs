@@ -148,10 +148,7 @@ impl EventWriter {
 
     /// An image (`Summary.Image`, PNG-encoded RGB).
     pub fn image(&mut self, tag: &str, step: u64, img: &image::RgbImage) -> Result<()> {
-        let mut png = Vec::new();
-        image::DynamicImage::ImageRgb8(img.clone())
-            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-            .map_err(|e| Error::msg(format!("encoding the {tag} image as PNG: {e}")))?;
+        let png = crate::video::png_bytes(img)?;
         let mut im = Proto::default();
         im.uint(1, img.height() as u64);
         im.uint(2, img.width() as u64);
