@@ -5,7 +5,7 @@
 
 mod common;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use common::{fixture, load_tensors, manifest, max_abs, rel_l2};
 use std::collections::HashMap;
 use videovla::config::DiffusionSection;
@@ -182,7 +182,7 @@ fn ddim_loop(mode: &str) {
     let shape = SampleShape {
         video: x.dims().to_vec(),
         actions: a.dims().to_vec(),
-        device: Device::Cpu,
+        device: common::device(),
     };
     let mut noise = NoiseSource::injected([x.clone(), a.clone()]);
     let out = ddim.sample(&mut model, &shape, &mut noise, true).unwrap();
@@ -351,7 +351,7 @@ fn dpmpp_rollout(n: usize) {
     let shape = SampleShape {
         video: noise[0].dims().to_vec(),
         actions: noise[1].dims().to_vec(),
-        device: Device::Cpu,
+        device: common::device(),
     };
     let mut src = NoiseSource::injected(noise);
     let out = s.sample(&mut model, &shape, &mut src, true).unwrap();
@@ -498,7 +498,7 @@ fn train_step(name: &str) {
         .unwrap()
         .affine(scale, 0.0)
         .unwrap();
-    let u = Tensor::new(&[e["dropout_draw"].as_f64().unwrap()], &Device::Cpu).unwrap();
+    let u = Tensor::new(&[e["dropout_draw"].as_f64().unwrap()], &common::device()).unwrap();
     let mut n = NoiseSource::injected([u]);
     let cond = obj
         .image_condition(&latent, clip.dim(1).unwrap(), &mut n)
@@ -621,7 +621,7 @@ impl Denoiser for TinyDit {
         };
         let x = Tensor::cat(&vec![inp.video; n], 0)?;
         let img = Tensor::cat(&vec![&self.image; n], 0)?;
-        let t = Tensor::new(vec![inp.video_timestep as f32; n], &Device::Cpu)?;
+        let t = Tensor::new(vec![inp.video_timestep as f32; n], &common::device())?;
         let out = self
             .dit
             .forward(&videovla::models::transformer::DitInputs {
@@ -659,7 +659,7 @@ fn ddim_end_to_end_with_rust_dit_matches_diffusers_loop() {
         &fixture("models/transformer-tiny"),
         &LoadOptions::default(),
         DType::F32,
-        &Device::Cpu,
+        &common::device(),
     )
     .expect("load transformer-tiny");
     let mut model = TinyDit {
@@ -675,7 +675,7 @@ fn ddim_end_to_end_with_rust_dit_matches_diffusers_loop() {
     let shape = SampleShape {
         video: x.dims().to_vec(),
         actions: a.dims().to_vec(),
-        device: Device::Cpu,
+        device: common::device(),
     };
     let mut noise = NoiseSource::injected([x.clone(), a.clone()]);
     let out = ddim.sample(&mut model, &shape, &mut noise, true).unwrap();
@@ -709,8 +709,8 @@ impl Denoiser for ReleaseDit {
         let x = Tensor::cat(&vec![inp.video; n], 0)?;
         let img = Tensor::cat(&vec![&self.concat; n], 0)?;
         let a = Tensor::cat(&vec![inp.actions; n], 0)?;
-        let t = Tensor::new(vec![inp.video_timestep as f32; n], &Device::Cpu)?;
-        let ids = Tensor::new(vec![self.robot_id; n], &Device::Cpu)?;
+        let t = Tensor::new(vec![inp.video_timestep as f32; n], &common::device())?;
+        let ids = Tensor::new(vec![self.robot_id; n], &common::device())?;
         let out = self
             .dit
             .forward(&videovla::models::transformer::DitInputs {
@@ -747,7 +747,7 @@ fn dpmpp_end_to_end(n: usize) -> (f64, f64) {
         &fixture("sampler_release").join("dit-bf16.pt"),
         &opts,
         DType::F32,
-        &Device::Cpu,
+        &common::device(),
     )
     .expect("load the released tiny DiT");
     let mut model = ReleaseDit {
@@ -763,7 +763,7 @@ fn dpmpp_end_to_end(n: usize) -> (f64, f64) {
     let shape = SampleShape {
         video: noise[0].dims().to_vec(),
         actions: noise[1].dims().to_vec(),
-        device: Device::Cpu,
+        device: common::device(),
     };
     let out = release_sampler(n)
         .sample(&mut model, &shape, &mut NoiseSource::injected(noise), false)
@@ -819,7 +819,7 @@ fn configured_rollout(
     let shape = SampleShape {
         video: noise[0].dims().to_vec(),
         actions: noise[1].dims().to_vec(),
-        device: Device::Cpu,
+        device: common::device(),
     };
     let mut src = NoiseSource::injected(noise);
     let out = s.sample(&mut model, &shape, &mut src, false).unwrap();

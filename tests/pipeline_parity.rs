@@ -17,7 +17,7 @@ fn opts(noise: Option<InjectedNoise>) -> PredictOptions {
         robot_id: videovla::pipeline::RELEASED_ROBOT_ID,
         latent_frames: None,
         dtype: candle_core::DType::F32,
-        device: candle_core::Device::Cpu,
+        device: common::device(),
         text_cache: None,
         decode: false,
         progress: false,
@@ -96,7 +96,7 @@ fn each_stage_matches_reference() {
     let e = &m["entries"];
     let t = load_tensors(&fixture("pipeline/reference.safetensors"));
     let b = bundle();
-    let dev = candle_core::Device::Cpu;
+    let dev = common::device();
     let text = encode_text(
         &b,
         &[e["instruction"].as_str().unwrap()],

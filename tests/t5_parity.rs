@@ -4,7 +4,7 @@
 
 mod common;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use common::{fixture, load_tensors, manifest, max_abs, rel_l2, stderr, videovla};
 use videovla::models::t5::model::relative_position_bucket;
 use videovla::models::t5::{
@@ -27,8 +27,12 @@ fn case(model: &str, case: &str) -> (Tensor, Tensor) {
 fn f32_matches_transformers_two_configs() {
     let m = manifest("t5");
     for model in ["t5-a", "t5-b"] {
-        let enc =
-            T5Encoder::load(&fixture(&format!("t5/{model}")), DType::F32, &Device::Cpu).unwrap();
+        let enc = T5Encoder::load(
+            &fixture(&format!("t5/{model}")),
+            DType::F32,
+            &common::device(),
+        )
+        .unwrap();
         for c in ["ids226", "short"] {
             let (ids, want) = case(model, c);
             let got = enc.forward(&ids).unwrap();
@@ -58,7 +62,7 @@ fn half_precision_matches_transformers_half() {
         ("bf16", DType::BF16, BF16_TOL),
         ("f16", DType::F16, F16_TOL),
     ] {
-        let enc = T5Encoder::load(&fixture("t5/t5-a"), dtype, &Device::Cpu).unwrap();
+        let enc = T5Encoder::load(&fixture("t5/t5-a"), dtype, &common::device()).unwrap();
         let t = load_tensors(&fixture(&format!("t5/t5-a-{key}.safetensors")));
         let got = enc.forward(&t["input_ids"]).unwrap();
         assert_eq!(got.dtype(), dtype);
@@ -102,7 +106,7 @@ fn candle_transformers_t5_agrees_in_f32() {
     let cfg: ct5::Config =
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     let files = videovla::checkpoint::weight_files(&dir).unwrap();
-    let vb = videovla::checkpoint::var_builder(&files, DType::F32, &Device::Cpu).unwrap();
+    let vb = videovla::checkpoint::var_builder(&files, DType::F32, &common::device()).unwrap();
     let mut theirs = ct5::T5EncoderModel::load(vb, &cfg).unwrap();
     let (ids, want) = case("t5-a", "ids226");
     let y = theirs.forward(&ids.to_dtype(DType::U32).unwrap()).unwrap();
@@ -114,9 +118,9 @@ fn candle_transformers_t5_agrees_in_f32() {
 #[test]
 fn loads_the_shared_sharded_fixture_and_reports_missing_keys() {
     let dir = fixture("models/t5-tiny");
-    let enc = T5Encoder::load(&dir, DType::F32, &Device::Cpu).unwrap();
+    let enc = T5Encoder::load(&dir, DType::F32, &common::device()).unwrap();
     assert!(enc.config().activation().unwrap().0);
-    let ids = Tensor::new(&[[5i64, 9, 1, 0]], &Device::Cpu).unwrap();
+    let ids = Tensor::new(&[[5i64, 9, 1, 0]], &common::device()).unwrap();
     let y = enc.forward(&ids).unwrap();
     assert_eq!(y.dims(), &[1, 4, 32]);
     // A config whose sizes do not match the weights is a clear error, not a panic.
@@ -129,7 +133,7 @@ fn loads_the_shared_sharded_fixture_and_reports_missing_keys() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     cfg["num_layers"] = 5.into();
     std::fs::write(tmp.path().join("config.json"), cfg.to_string()).unwrap();
-    let e = T5Encoder::load(tmp.path(), DType::F32, &Device::Cpu)
+    let e = T5Encoder::load(tmp.path(), DType::F32, &common::device())
         .unwrap_err()
         .to_string();
     assert!(e.contains("block.3"), "{e}");
@@ -159,7 +163,7 @@ fn component_cli_matches_reference() {
     assert!(r <= F32_TOL, "rel-L2 {r:.3e}");
     // Wrong input tensor name.
     let bad = tmp.path().join("bad.safetensors");
-    let x = Tensor::zeros((1, 3), DType::I64, &Device::Cpu).unwrap();
+    let x = Tensor::zeros((1, 3), DType::I64, &common::device()).unwrap();
     candle_core::safetensors::save(&std::collections::HashMap::from([("ids", x)]), &bad).unwrap();
     let o = videovla(&[
         "component",
@@ -224,7 +228,7 @@ fn encode_text_cli_end_to_end_with_cache() {
     let opts = EncodeOptions {
         model_dir: &model,
         dtype: DType::F32,
-        device: &Device::Cpu,
+        device: &common::device(),
         max_length: 226,
         batch_size: 1,
         cache: Some(&c),

@@ -9,7 +9,7 @@
 
 mod common;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use common::{fixture, load_tensors, manifest, rel_l2};
 use std::collections::HashMap;
@@ -63,8 +63,11 @@ fn build(cfg: &TransformerConfig, tensors: &HashMap<String, Tensor>) -> (Transfo
             data.insert(k.clone(), Var::from_tensor(t).unwrap());
         }
     }
-    let model =
-        Transformer::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let model = Transformer::new(
+        cfg,
+        VarBuilder::from_varmap(&vm, DType::F32, &common::device()),
+    )
+    .unwrap();
     // Transformer::new read every var and created none.
     let mut names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
     let want: Vec<String> = expected_shapes(cfg).into_keys().collect();
@@ -95,7 +98,7 @@ fn train_step(model: &Transformer, s: &HashMap<String, Tensor>) -> Step {
     let nb = obj.noise(x0, actions, &mut n).unwrap();
     assert_eq!(n.remaining(), 0);
     let t: Vec<f32> = nb.video_timesteps.iter().map(|&t| t as f32).collect();
-    let t = Tensor::new(t.as_slice(), &Device::Cpu).unwrap();
+    let t = Tensor::new(t.as_slice(), &common::device()).unwrap();
     let mut inp = DitInputs::new(&nb.video, &text, &t);
     inp.image_latents = Some(get(s, "inputs.concat"));
     inp.actions = Some(&nb.actions);
@@ -323,13 +326,21 @@ fn merge_lora_cli_output_equals_lora_model() {
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    let merged =
-        videovla::models::transformer::load(&out, &Default::default(), DType::F32, &Device::Cpu)
-            .unwrap();
+    let merged = videovla::models::transformer::load(
+        &out,
+        &Default::default(),
+        DType::F32,
+        &common::device(),
+    )
+    .unwrap();
     assert!(merged.config().lora.is_none());
-    let lora =
-        videovla::models::transformer::load(&src, &Default::default(), DType::F32, &Device::Cpu)
-            .unwrap();
+    let lora = videovla::models::transformer::load(
+        &src,
+        &Default::default(),
+        DType::F32,
+        &common::device(),
+    )
+    .unwrap();
     let st_m = train_step(&merged, &s);
     let st_l = train_step(&lora, &s);
     let r = rel(st_m.loss, st_l.loss);

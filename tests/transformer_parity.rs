@@ -4,7 +4,7 @@
 
 mod common;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use common::{fixture, load_tensors, manifest, rel_l2};
 use videovla::models::transformer::{load, DitInputs, LoadOptions, RopeTables};
 
@@ -24,22 +24,23 @@ fn cases(group: &str) -> Vec<(String, serde_json::Value)> {
 
 #[test]
 fn diffusers_parity_all_cases() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let cs = cases("transformer");
     assert!(cs.len() >= 5, "expected t2v/i2v x 2 seeds + sincos");
     for (name, c) in cs {
         let dir = fixture("transformer").join(c["model"].as_str().unwrap());
         let io = load_tensors(&fixture("transformer").join(c["io"].as_str().unwrap()));
-        let dit = load(&dir, &LoadOptions::default(), DType::F32, &dev).unwrap();
-        let mut inp = DitInputs::new(
-            &io["hidden_states"],
-            &io["encoder_hidden_states"],
-            &io["timestep"],
+        let (dt, tol) = (common::dtype(), common::tol(TOL));
+        let dit = load(&dir, &LoadOptions::default(), dt, &dev).unwrap();
+        let (hidden, text) = (
+            io["hidden_states"].to_dtype(dt).unwrap(),
+            io["encoder_hidden_states"].to_dtype(dt).unwrap(),
         );
+        let mut inp = DitInputs::new(&hidden, &text, &io["timestep"]);
         let out = dit.forward(&inp).unwrap();
         let e = rel_l2(&out.video, &io["sample"]);
         println!("{name}: sample rel-L2 {e:.3e}");
-        assert!(e <= TOL, "{name}: rel-L2 {e:.3e} > {TOL}");
+        assert!(e <= tol, "{name}: rel-L2 {e:.3e} > {tol}");
         if c["rope"].as_bool().unwrap() {
             // Our diffusers-grid tables equal the pipeline's.
             let (b, f, _, h, w) = io["hidden_states"].dims5().unwrap();
@@ -59,7 +60,7 @@ fn diffusers_parity_all_cases() {
             let out = dit.forward(&inp).unwrap();
             let e = rel_l2(&out.video, &io["sample_integer_rope"]);
             println!("{name}: sample_integer_rope rel-L2 {e:.3e}");
-            assert!(e <= TOL, "{name} (integer rope): rel-L2 {e:.3e} > {TOL}");
+            assert!(e <= tol, "{name} (integer rope): rel-L2 {e:.3e} > {tol}");
             // And the model's own integer mode builds the same tables.
             let mut cfg = dit.config().clone();
             cfg.rope_grid = videovla::models::transformer::RopeGrid::Integer;
@@ -80,7 +81,7 @@ fn diffusers_parity_all_cases() {
 
 #[test]
 fn sharded_diffusers_checkpoint_loads_and_matches() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let m = manifest("transformer");
     let sharded = fixture("transformer").join(m["sharded"].as_str().unwrap());
     let single_name = m["sharded"]
@@ -148,7 +149,7 @@ fn release_opts() -> LoadOptions {
 
 #[test]
 fn released_sat_dit_parity_video_and_action() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     for (name, c) in cases("transformer_release") {
         let ckpt = fixture("transformer_release").join(c["checkpoint"].as_str().unwrap());
         let io = load_tensors(&fixture("transformer_release").join(c["io"].as_str().unwrap()));
@@ -183,9 +184,14 @@ fn released_sat_dit_parity_video_and_action() {
 fn sat_checkpoint_without_config_names_the_grid_problem() {
     let c = &manifest("transformer_release")["cases"]["s0"];
     let ckpt = fixture("transformer_release").join(c["checkpoint"].as_str().unwrap());
-    let e = load(&ckpt, &LoadOptions::default(), DType::F32, &Device::Cpu)
-        .expect_err("must fail without the grid")
-        .to_string();
+    let e = load(
+        &ckpt,
+        &LoadOptions::default(),
+        DType::F32,
+        &common::device(),
+    )
+    .expect_err("must fail without the grid")
+    .to_string();
     assert!(
         e.contains("pos_embedding") && e.contains("--sat-config"),
         "{e}"
@@ -221,7 +227,7 @@ fn component_dit_cli_on_sat_dir() {
 
 #[test]
 fn missing_extra_and_misshaped_keys_fail_together() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let c = &manifest("transformer")["cases"]["i2v_learned_s0"];
     let src = fixture("transformer").join(c["model"].as_str().unwrap());
     let mut t = load_tensors(&src.join("diffusion_pytorch_model.safetensors"));
@@ -252,7 +258,7 @@ fn missing_extra_and_misshaped_keys_fail_together() {
 
 #[test]
 fn sat_pickles_bf16_with_and_without_module_wrapper_load() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let m = manifest("transformer_release");
     let with =
         fixture("transformer_release").join(m["cases"]["s0"]["checkpoint"].as_str().unwrap());
@@ -290,7 +296,7 @@ fn sat_pickles_bf16_with_and_without_module_wrapper_load() {
 
 #[test]
 fn diffusers_backbone_into_videovla_with_fresh_action_params() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let c = &manifest("transformer")["cases"]["i2v_learned_s0"];
     let dir = fixture("transformer").join(c["model"].as_str().unwrap());
     let mut cfg: videovla::models::transformer::TransformerConfig =
@@ -364,7 +370,7 @@ fn synthetic_5b_loads_in_bf16_with_peak_rss() {
     let p = synthetic_5b(dir.path());
     let before = peak_rss_kib();
     let t0 = std::time::Instant::now();
-    let dit = load(&p, &LoadOptions::default(), DType::BF16, &Device::Cpu).unwrap();
+    let dit = load(&p, &LoadOptions::default(), DType::BF16, &common::device()).unwrap();
     let secs = t0.elapsed().as_secs_f64();
     let peak = peak_rss_kib();
     let cfg = dit.config();
@@ -408,7 +414,7 @@ fn learned_pos_embedding_resampling_matches_torch_trilinear() {
 
 #[test]
 fn diffusers_learned_pos_embedding_is_resampled_to_a_new_grid() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let c = &manifest("transformer")["cases"]["i2v_learned_s0"];
     let dir = fixture("transformer").join(c["model"].as_str().unwrap());
     let mut cfg: videovla::models::transformer::TransformerConfig =
@@ -439,7 +445,7 @@ fn bench_dit_forward() {
         return;
     };
     let dir = std::path::PathBuf::from(dir);
-    let dev = Device::Cpu;
+    let dev = common::device();
     let dit = load(
         &dir.join("model"),
         &LoadOptions::default(),
@@ -470,7 +476,7 @@ fn bench_dit_forward() {
 /// All grids run through one loaded model, in turn and then again (tables cached per grid).
 #[test]
 fn diffusers_sincos_model_at_other_latent_grids() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let m = manifest("transformer_sincos");
     let dit = load(
         &fixture("transformer_sincos").join(m["model"].as_str().unwrap()),
@@ -515,7 +521,7 @@ fn diffusers_sincos_model_at_other_latent_grids() {
 /// saying what the embedding covers and what the input is.
 #[test]
 fn learned_pos_embedding_at_another_resolution_names_expected_and_found() {
-    let dev = Device::Cpu;
+    let dev = common::device();
     let c = &manifest("transformer")["cases"]["i2v_learned_s0"];
     let dit = load(
         &fixture("transformer").join(c["model"].as_str().unwrap()),
@@ -556,7 +562,7 @@ fn async_training_step_has_finite_loss_and_grads() {
     use videovla::models::transformer::{
         expected_shapes, RopeGrid, Transformer, TransformerConfig,
     };
-    let dev = Device::Cpu;
+    let dev = common::device();
     let cfg = TransformerConfig {
         num_attention_heads: 2,
         attention_head_dim: 16,

@@ -3,7 +3,7 @@
 
 mod common;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use common::{fixture, load_tensors, manifest, max_abs, rel_l2};
 use std::collections::HashMap;
 use videovla::models::vae::{
@@ -23,7 +23,7 @@ fn case(
     let entry = m["cases"][name].clone();
     assert!(entry.is_object(), "no fixture case {name}");
     let model = fixture(entry["model"].as_str().unwrap());
-    let vae = AutoencoderKLCogVideoX::load(&model, DType::F32, &Device::Cpu).unwrap();
+    let vae = AutoencoderKLCogVideoX::load(&model, common::dtype(), &common::device()).unwrap();
     let t = load_tensors(&fixture("vae").join(entry["file"].as_str().unwrap()));
     (vae, t, entry)
 }
@@ -31,17 +31,19 @@ fn case(
 fn check(what: &str, got: &Tensor, want: &Tensor) {
     assert_eq!(got.dims(), want.dims(), "{what}: shape");
     let r = rel_l2(got, want);
+    let tol = common::tol(TOL);
     eprintln!("{what}: rel-L2 {r:.2e}");
     assert!(
-        r <= TOL,
-        "{what}: rel-L2 {r:.3e} > {TOL:e} (max |d| {:.3e})",
+        r <= tol,
+        "{what}: rel-L2 {r:.3e} > {tol:e} (max |d| {:.3e})",
         max_abs(got, want)
     );
 }
 
 fn encode_case(name: &str) {
     let (vae, t, _) = case(name);
-    let post = vae.encode(&t["inputs.sample"]).unwrap();
+    let x = t["inputs.sample"].to_dtype(common::dtype()).unwrap();
+    let post = vae.encode(&x).unwrap();
     check(
         &format!("{name} mean"),
         &post.mean,
@@ -56,7 +58,9 @@ fn encode_case(name: &str) {
 
 fn decode_case(name: &str) {
     let (vae, t, _) = case(name);
-    let y = vae.decode(&t["inputs.z"]).unwrap();
+    let y = vae
+        .decode(&t["inputs.z"].to_dtype(common::dtype()).unwrap())
+        .unwrap();
     check(&format!("{name} sample"), &y, &t["outputs.sample"]);
 }
 
@@ -198,7 +202,8 @@ fn decode_13_latents_six_chunks_with_cache() {
 #[test]
 fn posterior_sample_with_recorded_noise() {
     let (vae, t, _) = case("sample_a_5");
-    let post = vae.encode(&t["inputs.sample"]).unwrap();
+    let x = t["inputs.sample"].to_dtype(common::dtype()).unwrap();
+    let post = vae.encode(&x).unwrap();
     check("mode", post.mode(), &t["outputs.latent_mean"]);
     let s = post.sample_with_noise(&t["inputs.noise"]).unwrap();
     check("sample", &s, &t["outputs.latent_sample"]);
@@ -230,7 +235,8 @@ fn tiled_encode_decode_match_upstream() {
     check("untiled sample", &y_u, &t["intermediates.untiled_sample"]);
 
     vae.set_tiling(Some(tiling)).unwrap();
-    let post = vae.encode(&t["inputs.sample"]).unwrap();
+    let x = t["inputs.sample"].to_dtype(common::dtype()).unwrap();
+    let post = vae.encode(&x).unwrap();
     check("tiled mean", &post.mean, &t["outputs.latent_mean"]);
     check("tiled logvar", &post.logvar, &t["outputs.latent_logvar"]);
     let y = vae.decode(&t["inputs.z"]).unwrap();
@@ -276,16 +282,16 @@ fn tiling_that_cannot_run_is_an_error() {
 #[test]
 fn bad_shapes_are_rejected_with_nearest_sizes() {
     let (vae, _, _) = case("decode_a_3");
-    let x = Tensor::zeros((1, 3, 8, 32, 32), DType::F32, &Device::Cpu).unwrap();
+    let x = Tensor::zeros((1, 3, 8, 32, 32), DType::F32, &common::device()).unwrap();
     let e = vae.encode(&x).unwrap_err().to_string();
     assert!(
         e.contains("8 frames") && e.contains("nearest valid: 9"),
         "{e}"
     );
-    let x = Tensor::zeros((1, 3, 9, 30, 32), DType::F32, &Device::Cpu).unwrap();
+    let x = Tensor::zeros((1, 3, 9, 30, 32), DType::F32, &common::device()).unwrap();
     let e = vae.encode(&x).unwrap_err().to_string();
     assert!(e.contains("height 30") && e.contains("32"), "{e}");
-    let z = Tensor::zeros((1, 5, 2, 4, 4), DType::F32, &Device::Cpu).unwrap();
+    let z = Tensor::zeros((1, 5, 2, 4, 4), DType::F32, &common::device()).unwrap();
     assert!(vae.decode(&z).is_err());
 }
 
@@ -343,7 +349,7 @@ fn cli_vae_encode_and_decode() {
 
     // A bad frame count fails with a message, not a panic.
     let bad = dir.path().join("bad.safetensors");
-    let x = Tensor::zeros((1, 3, 6, 16, 16), DType::F32, &Device::Cpu).unwrap();
+    let x = Tensor::zeros((1, 3, 6, 16, 16), DType::F32, &common::device()).unwrap();
     candle_core::safetensors::save(&HashMap::from([("sample".to_string(), x)]), &bad).unwrap();
     let o = common::videovla(&[
         "-q",
@@ -366,7 +372,7 @@ fn cli_vae_encode_and_decode() {
 fn f16_generic_path_is_close() {
     let (_, t, _) = case("encode_a_17");
     let model = fixture("models/vae-tiny");
-    let vae = AutoencoderKLCogVideoX::load(&model, DType::F16, &Device::Cpu).unwrap();
+    let vae = AutoencoderKLCogVideoX::load(&model, DType::F16, &common::device()).unwrap();
     let mean = vae.encode(&t["inputs.sample"]).unwrap().mean;
     assert_eq!(mean.dtype(), DType::F16);
     let r = rel_l2(
@@ -391,16 +397,17 @@ fn encoder_only_and_decoder_only_loads_match_the_reference() {
         let entry = &m["cases"][name];
         let model = fixture(entry["model"].as_str().unwrap());
         let t = load_tensors(&fixture("vae").join(entry["file"].as_str().unwrap()));
-        let vae =
-            AutoencoderKLCogVideoX::load_parts(&model, DType::F32, &Device::Cpu, half).unwrap();
+        let vae = AutoencoderKLCogVideoX::load_parts(&model, DType::F32, &common::device(), half)
+            .unwrap();
         match half {
             VaeParts::Encoder => {
-                let post = vae.encode(&t["inputs.sample"]).unwrap();
+                let x = t["inputs.sample"].to_dtype(common::dtype()).unwrap();
+                let post = vae.encode(&x).unwrap();
                 check("encoder-only mean", post.mode(), &t["outputs.latent_mean"]);
                 let z = Tensor::zeros(
                     (1, vae.cfg.latent_channels, 1, 2, 2),
                     DType::F32,
-                    &Device::Cpu,
+                    &common::device(),
                 )
                 .unwrap();
                 let e = vae.decode(&z).unwrap_err().to_string();
@@ -409,7 +416,7 @@ fn encoder_only_and_decoder_only_loads_match_the_reference() {
             _ => {
                 let got = vae.decode(&t["inputs.z"]).unwrap();
                 check("decoder-only sample", &got, &t["outputs.sample"]);
-                let x = Tensor::zeros((1, 3, 1, 8, 8), DType::F32, &Device::Cpu).unwrap();
+                let x = Tensor::zeros((1, 3, 1, 8, 8), DType::F32, &common::device()).unwrap();
                 let e = vae.encode(&x).unwrap_err().to_string();
                 assert!(e.contains("without its encoder"), "{e}");
             }

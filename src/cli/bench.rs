@@ -26,6 +26,8 @@ pub enum BenchCmd {
     Predict(super::bench_predict::PredictBenchArgs),
     /// One DiT training step (noising, forward, loss, backward, AdamW): samples/s and peak RSS.
     Train(super::bench_train::TrainBenchArgs),
+    /// An all-zero bundle with a config's real shapes (sparse files) for `bench predict`.
+    MakeBundle(super::bench_bundle::MakeBundleArgs),
     /// Decoded frames/s of a whole MP4 video track (H.264 or AV1), as LeRobot video features cost.
     Video(super::bench_video::VideoBenchArgs),
 }
@@ -61,6 +63,7 @@ pub fn run(g: &GlobalOpts, a: BenchArgs) -> Result<()> {
         BenchCmd::Data(x) => super::bench_data::run_data(g, x),
         BenchCmd::Predict(x) => super::bench_predict::run_predict(g, x),
         BenchCmd::Train(x) => super::bench_train::run_train(g, x),
+        BenchCmd::MakeBundle(x) => super::bench_bundle::run(g, x),
         BenchCmd::Video(x) => super::bench_video::run_video(g, x),
     }
 }

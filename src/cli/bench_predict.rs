@@ -38,6 +38,9 @@ pub struct PredictBenchArgs {
     /// Sampler steps (default: the config's `diffusion.num_inference_steps`).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// Latent frames to predict (default: the config's, from `model.sample_frames`).
+    #[arg(long)]
+    pub latent_frames: Option<usize>,
     /// Timed control steps (after `--warmup` untimed ones).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
@@ -148,7 +151,12 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
         image: pipeline::load_observation(&a.image)?,
         instruction: INSTRUCTION.to_string(),
     };
-    let frames = cfg.model.latent_frames();
+    let frames = a.latent_frames.unwrap_or(cfg.model.latent_frames());
+    anyhow::ensure!(
+        (1..=cfg.model.latent_frames()).contains(&frames),
+        "--latent-frames {frames}: expected 1..={} (the config's latent frames)",
+        cfg.model.latent_frames()
+    );
     let opts = PredictOptions {
         sampler: SamplerOverrides {
             steps: a.steps,

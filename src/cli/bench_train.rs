@@ -2,6 +2,7 @@
 //! released objective's noising (`TrainingObjective`), forward, loss, backward and an AdamW step
 //! over every parameter, through the trainer's own `train::step` — at a config's sizes
 //! (default `configs/bench-medium.json`), with random weights.
+//! With `--set 'model.lora={"rank":R,"alpha":R}'` it times a LoRA step (adapters only).
 //! `scripts/bench/bench_torch.py train` times the same step of the released engine
 //! (`SATVideoDiffusionEngine_withact.forward` + `loss.backward()` + `torch.optim.AdamW`), and
 //! `scripts/bench/bench_torch.py compare-train` alternates the two.
@@ -74,17 +75,27 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
     );
     let dev = &rt.device;
 
-    // f32 master weights as trainable vars (the trainer's full fine-tune).
+    // f32 master weights as trainable vars (the trainer's full fine-tune). With `model.lora` set
+    // only the adapters train and the base weights are frozen zeros in the compute dtype (what
+    // a LoRA step holds and computes; the values do not change its time or memory).
     let t_load = Instant::now();
+    let lora = m.lora.is_some();
     let vm = VarMap::new();
+    let mut frozen = std::collections::HashMap::new();
     {
         let mut data = vm.data().lock().expect("fresh VarMap");
         for (name, shape) in expected_shapes(m) {
+            if lora && !videovla::models::transformer::lora::is_lora_key(&name) {
+                frozen.insert(name, Tensor::zeros(shape.as_slice(), rt.dtype, dev)?);
+                continue;
+            }
             let t = videovla::train::params::fresh_tensor(&name, &shape, a.seed, dev)?;
-            data.insert(name, Var::from_tensor(&t)?);
+            let v = Var::from_tensor(&t)?;
+            frozen.insert(name.clone(), v.as_tensor().clone());
+            data.insert(name, v);
         }
     }
-    let model = Transformer::new(m, VarBuilder::from_varmap(&vm, rt.dtype, dev))?;
+    let model = Transformer::new(m, VarBuilder::from_tensors(frozen, rt.dtype, dev))?;
     let mut vars: Vec<(String, Var)> = vm
         .data()
         .lock()

@@ -4,6 +4,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_bundle;
 mod bench_data;
 mod bench_predict;
 mod bench_train;

@@ -6,12 +6,64 @@ use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Output;
+use std::sync::OnceLock;
+
+/// Device of the parity suites: `VIDEOVLA_TEST_DEVICE` = `cpu` (default), `cuda` or `cuda:N`
+/// (`scripts/gpu_check.sh` runs them on a GPU against the same fixtures).
+pub fn device() -> Device {
+    static DEV: OnceLock<Device> = OnceLock::new();
+    DEV.get_or_init(|| {
+        let name = std::env::var("VIDEOVLA_TEST_DEVICE").unwrap_or_default();
+        match name.as_str() {
+            "" | "cpu" => Device::Cpu,
+            "cuda" => {
+                Device::new_cuda(0).unwrap_or_else(|e| panic!("VIDEOVLA_TEST_DEVICE=cuda: {e}"))
+            }
+            other => {
+                let n = other
+                    .strip_prefix("cuda:")
+                    .and_then(|n| n.parse::<usize>().ok())
+                    .unwrap_or_else(|| {
+                        panic!("VIDEOVLA_TEST_DEVICE={other}: expected cpu, cuda or cuda:N")
+                    });
+                Device::new_cuda(n).unwrap_or_else(|e| panic!("VIDEOVLA_TEST_DEVICE={other}: {e}"))
+            }
+        }
+    })
+    .clone()
+}
+
+/// Compute dtype of the model-vs-fixture cases that honour `VIDEOVLA_TEST_DTYPE` (`f32`, the
+/// default, or `bf16`); the other tests keep their own dtypes.
+pub fn dtype() -> DType {
+    match std::env::var("VIDEOVLA_TEST_DTYPE").as_deref() {
+        Err(_) | Ok("") | Ok("f32") => DType::F32,
+        Ok("bf16") => DType::BF16,
+        Ok(other) => panic!("VIDEOVLA_TEST_DTYPE={other}: expected f32 or bf16"),
+    }
+}
+
+/// Rel-L2 bound of those cases: the test's own f32 bound, or 2e-2 in bf16 (bf16 keeps 8 bits of
+/// mantissa; norms, softmax and RoPE still run in f32).
+pub fn tol(f32_tol: f64) -> f64 {
+    if dtype() == DType::BF16 {
+        2e-2
+    } else {
+        f32_tol
+    }
+}
+
+/// The repository root: `VIDEOVLA_TEST_ROOT` when test binaries built elsewhere run in another
+/// checkout (`scripts/gpu_check.sh --bins`), else the one they were built in.
+pub fn root() -> PathBuf {
+    std::env::var_os("VIDEOVLA_TEST_ROOT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+}
 
 /// `assets/<rel>`.
 pub fn asset(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("assets")
-        .join(rel)
+    root().join("assets").join(rel)
 }
 
 /// Copies a directory tree (a bundle to modify in a test).
@@ -30,10 +82,7 @@ pub fn copy_dir(src: &Path, dst: &Path) {
 
 /// `tests/fixtures/<rel>`.
 pub fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests")
-        .join("fixtures")
-        .join(rel)
+    root().join("tests").join("fixtures").join(rel)
 }
 
 /// The `manifest.json` of a fixture group.
@@ -43,9 +92,9 @@ pub fn manifest(group: &str) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
-/// All tensors of a safetensors file, on the CPU, in their stored dtype.
+/// All tensors of a safetensors file, on the test [`device`], in their stored dtype.
 pub fn load_tensors(path: &Path) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(path, &Device::Cpu)
+    candle_core::safetensors::load(path, &device())
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
@@ -95,9 +144,16 @@ pub fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
         .unwrap()
 }
 
+/// The `videovla` binary: `VIDEOVLA_TEST_BIN`, else the one cargo built with these tests.
+pub fn videovla_bin() -> PathBuf {
+    std::env::var_os("VIDEOVLA_TEST_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_videovla")))
+}
+
 /// Runs the built `videovla` binary with `args`.
 pub fn videovla(args: &[&str]) -> Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_videovla"))
+    std::process::Command::new(videovla_bin())
         .args(args)
         .env_remove("RUST_LOG")
         .output()

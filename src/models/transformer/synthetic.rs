@@ -4,10 +4,8 @@
 
 use super::config::TransformerConfig;
 use super::keymap::SAT_PREFIX;
-use crate::{Error, Result};
+pub use crate::models::synthetic::write_sparse_safetensors;
 use std::collections::BTreeMap;
-use std::io::Write;
-use std::path::Path;
 
 /// Tensor names and shapes of the released SAT state dict for `cfg` (prefixed with
 /// [`SAT_PREFIX`]), including the RoPE buffers and SAT's unused position table, as
@@ -116,47 +114,6 @@ pub fn sat_shapes(cfg: &TransformerConfig) -> BTreeMap<String, Vec<usize>> {
         );
     }
     m
-}
-
-/// Writes a safetensors file whose tensors (`dtype` "BF16", "F32", ...) are all zero, without
-/// writing their bytes (the data region is a sparse hole). Returns the file size.
-pub fn write_sparse_safetensors(
-    path: &Path,
-    tensors: &BTreeMap<String, Vec<usize>>,
-    dtype: &str,
-) -> Result<u64> {
-    let size = match dtype {
-        "BF16" | "F16" => 2,
-        "F32" => 4,
-        _ => {
-            return Err(Error::msg(format!(
-                "synthetic checkpoint: unsupported dtype {dtype}"
-            )))
-        }
-    };
-    let mut header = serde_json::Map::new();
-    let mut off = 0usize;
-    for (name, shape) in tensors {
-        let n = shape.iter().product::<usize>() * size;
-        header.insert(
-            name.clone(),
-            serde_json::json!({"dtype": dtype, "shape": shape, "data_offsets": [off, off + n]}),
-        );
-        off += n;
-    }
-    let mut h = serde_json::to_vec(&serde_json::Value::Object(header))
-        .map_err(|e| Error::msg(e.to_string()))?;
-    // Pad to 8 bytes as the reference writer does (alignment of the data region).
-    while !h.len().is_multiple_of(8) {
-        h.push(b' ');
-    }
-    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(&(h.len() as u64).to_le_bytes())
-        .and_then(|_| f.write_all(&h))
-        .map_err(|e| Error::io(path, e))?;
-    let total = 8 + h.len() as u64 + off as u64;
-    f.set_len(total).map_err(|e| Error::io(path, e))?;
-    Ok(total)
 }
 
 #[cfg(test)]
