@@ -48,7 +48,8 @@ gpu_check plan (features $FEATURES; results in $OUT):
            then bf16: ${BF16_CASES[*]}
   phase 2  videovla bench make-bundle --config $BENCH_CFG --out $OUT/bundle-5b (sparse, no bytes)
            videovla --device cuda --dtype bf16 bench predict --config $BENCH_CFG --bundle $OUT/bundle-5b
-             --latent-frames 4 --steps 10 (CFG on); then 13 latents --steps 50
+             --latent-frames 4 --sampler ddim --steps 10 (dynamic CFG: 2 DiT calls a step);
+             then 13 latents, the release's dpmpp2m-sde, 50 steps
   phase 3  videovla --device cuda --dtype bf16 bench train --config $BENCH_CFG --set model.sample_frames=13
              --set '$LORA'
   phase 4  RANK=0 WORLD_SIZE=1 LOCAL_RANK=0 videovla --device cuda train --config tiny (2 steps, NCCL)
@@ -178,7 +179,7 @@ if want 2; then
     B="$OUT/bundle-5b"
     [ -f "$B/config.json" ] || "$VV" bench make-bundle --config "$BENCH_CFG" --out "$B" >"$OUT/make-bundle.log" 2>&1
     run_step predict-5b-4lat-10steps 150 "$VV" --device cuda --dtype bf16 bench predict --json \
-        --config "$BENCH_CFG" --latent-frames 4 --bundle "$B" --steps 10 --warmup 1 --repeats 3
+        --config "$BENCH_CFG" --latent-frames 4 --bundle "$B" --sampler ddim --steps 10 --warmup 1 --repeats 3
     run_step predict-5b-13lat-50steps 150 "$VV" --device cuda --dtype bf16 bench predict --json \
         --config "$BENCH_CFG" --bundle "$B" --steps 50 --warmup 1 --repeats 2
 fi

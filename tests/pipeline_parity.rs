@@ -22,6 +22,7 @@ fn opts(noise: Option<InjectedNoise>) -> PredictOptions {
         decode: false,
         progress: false,
         noise,
+        samples: 1,
     }
 }
 

@@ -63,6 +63,7 @@ fn reply(chunk: Vec<Vec<f32>>) -> PolicyReply {
         robot_id: 0,
         model_calls: 1,
         timing: ServerTiming::default(),
+        confidence: None,
     }
 }
 

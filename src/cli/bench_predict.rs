@@ -13,7 +13,6 @@ use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
 use videovla::config::Config;
-use videovla::diffusion::SamplerOverrides;
 use videovla::models::t5::{T5Encoder, T5Tokenizer};
 use videovla::models::vae::{from_dit_latents, AutoencoderKLCogVideoX};
 use videovla::pipeline::{self, Bundle, BundleOverrides, PredictOptions, Request};
@@ -35,9 +34,9 @@ pub struct PredictBenchArgs {
     /// Observation image.
     #[arg(long, default_value = "assets/observation.png")]
     pub image: PathBuf,
-    /// Sampler steps (default: the config's `diffusion.num_inference_steps`).
-    #[arg(long)]
-    pub steps: Option<usize>,
+    /// Sampler, steps and guidance (default: the config's `diffusion` section).
+    #[command(flatten)]
+    pub sampler: super::policy_opts::SamplerOpts,
     /// Latent frames to predict (default: the config's, from `model.sample_frames`).
     #[arg(long)]
     pub latent_frames: Option<usize>,
@@ -158,10 +157,7 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
         cfg.model.latent_frames()
     );
     let opts = PredictOptions {
-        sampler: SamplerOverrides {
-            steps: a.steps,
-            ..Default::default()
-        },
+        sampler: a.sampler.overrides()?,
         seed: a.seed,
         robot_id: ROBOT_ID,
         latent_frames: Some(frames),
@@ -171,8 +167,9 @@ pub fn run_predict(g: &GlobalOpts, a: PredictBenchArgs) -> Result<()> {
         decode: a.decode,
         progress: false,
         noise: None,
+        samples: 1,
     };
-    let steps = a.steps.unwrap_or(cfg.diffusion.num_inference_steps);
+    let steps = a.sampler.steps.unwrap_or(cfg.diffusion.num_inference_steps);
     let threads = candle_core::utils::get_num_threads();
 
     let mut runs: Vec<StepTimes> = Vec::with_capacity(a.repeats);

@@ -162,7 +162,7 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
         Some(real) => Some(write_compare(&a.output, &frames, real, a.fps)?),
         None => None,
     };
-    let summary = serde_json::json!({
+    let mut summary = serde_json::json!({
         "instruction": a.instruction,
         "image": a.image.display().to_string(),
         "actions": actions[0],
@@ -173,6 +173,12 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
         "timing_ms": out.timing,
         "seed": a.sample.seed,
     });
+    if let (Some(ag), Some(m)) = (&out.agreement, summary.as_object_mut()) {
+        m.insert("samples".into(), ag.samples.into());
+        m.insert("confidence".into(), ag.confidence[0].into());
+        m.insert("action_spread".into(), ag.action_spread[0].into());
+        m.insert("latent_spread".into(), ag.latent_spread[0].into());
+    }
     let json_path = a.output.join("actions.json");
     videovla::util::fs::write_atomic(
         &json_path,
@@ -196,6 +202,12 @@ pub fn run(g: &GlobalOpts, a: ImagineArgs) -> Result<()> {
         println!("comparison:    {}", c.display());
     }
     println!("actions:       {}", json_path.display());
+    if let Some(ag) = &out.agreement {
+        println!(
+            "confidence:    {:.3} over {} samples (action spread {:.4}, imagined-latent spread {:.4})",
+            ag.confidence[0], ag.samples, ag.action_spread[0], ag.latent_spread[0]
+        );
+    }
     let t = &out.timing;
     println!(
         "timing: text {:.0} ms, vae encode {:.0} ms, denoise {:.0} ms, vae decode {:.0} ms, total {:.0} ms",

@@ -114,6 +114,10 @@ pub struct SampleOpts {
     /// release; 4 or 7 for the paper's shorter-horizon ablations).
     #[arg(long)]
     pub future_latents: Option<usize>,
+    /// Chunks to draw per request (1..=64, batched): more than 1 keeps the chunk closest to the
+    /// others and reports a confidence from their agreement (spread of actions and imagined latents).
+    #[arg(long, default_value_t = 1)]
+    pub samples: usize,
 }
 
 impl SampleOpts {

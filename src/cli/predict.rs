@@ -182,7 +182,7 @@ pub fn print_result(
     let raw: Vec<Vec<Vec<f32>>> = out.raw_actions.to_vec3()?;
     for (i, (img, ins)) in pairs.iter().enumerate() {
         if a.json {
-            let v = serde_json::json!({
+            let mut v = serde_json::json!({
                 "image": img.display().to_string(),
                 "instruction": ins,
                 "actions": actions[i],
@@ -200,6 +200,12 @@ pub fn print_result(
                     "model_calls": out.model_calls,
                 },
             });
+            if let (Some(ag), Some(m)) = (&out.agreement, v.as_object_mut()) {
+                m.insert("samples".into(), ag.samples.into());
+                m.insert("confidence".into(), ag.confidence[i].into());
+                m.insert("action_spread".into(), ag.action_spread[i].into());
+                m.insert("latent_spread".into(), ag.latent_spread[i].into());
+            }
             println!("{}", serde_json::to_string(&v)?);
             continue;
         }
@@ -235,6 +241,12 @@ pub fn print_result(
             a.execute_first.min(actions[i].len()),
             actions[i].len()
         );
+        if let Some(ag) = &out.agreement {
+            println!(
+                "  confidence {:.3} over {} samples (action spread {:.4}, imagined-latent spread {:.4}; kept sample {})",
+                ag.confidence[i], ag.samples, ag.action_spread[i], ag.latent_spread[i], ag.chosen[i]
+            );
+        }
     }
     if !a.json {
         let t = &out.timing;
@@ -264,6 +276,7 @@ pub fn predict_options(
         decode,
         progress: !g.quiet,
         noise: None,
+        samples: s.samples,
     })
 }
 

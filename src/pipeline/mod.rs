@@ -4,6 +4,7 @@
 //! first and is dropped (or the embedding comes from the cache); the VAE encodes the observation;
 //! the DiT (mmap'd/loaded in the chosen dtype) samples; the VAE decoder runs only for `imagine`.
 
+pub mod confidence;
 pub mod norm;
 pub mod observation;
 
@@ -12,6 +13,7 @@ pub use crate::bundle::{
     resolve_source, resolve_source_with, Bundle, BundleOverrides, Component, DitWeights,
     RELEASED_ROBOT_ID,
 };
+pub use confidence::Agreement;
 pub use observation::{load_observation, observation_tensor};
 
 use crate::diffusion::{
@@ -169,6 +171,8 @@ pub struct PredictOptions {
     pub progress: bool,
     /// Replaces every random draw (for parity tests against recorded reference runs).
     pub noise: Option<InjectedNoise>,
+    /// Chunks drawn per request (1 = one chunk; more: see [`confidence`]).
+    pub samples: usize,
 }
 
 /// Recorded draws: the observation posterior noise and the sampler's draws in order.
@@ -200,6 +204,8 @@ pub struct PredictOutput {
     pub video: Option<Tensor>,
     pub timing: Timing,
     pub model_calls: usize,
+    /// The agreement of the chunks when more than one was drawn per request.
+    pub agreement: Option<Agreement>,
 }
 
 fn ms(t: Instant) -> f64 {
@@ -323,6 +329,39 @@ pub fn denoise(
     Ok((out, den.calls))
 }
 
+/// Stage 3 with `opts.samples` chunks per request: one denoise over the requests repeated
+/// `samples` times (each row draws its own noise), then the medoid chunk of each request and
+/// the agreement of all (`None` for one sample, which is exactly [`denoise`]).
+pub fn denoise_samples(
+    bundle: &Bundle,
+    dit: &Transformer,
+    text: Tensor,
+    image_latents: Tensor,
+    opts: &PredictOptions,
+) -> Result<(crate::diffusion::SampleOutput, usize, Option<Agreement>)> {
+    let n = opts.samples;
+    confidence::check_samples(n)?;
+    if n == 1 {
+        let (out, calls) = denoise(bundle, dit, text, image_latents, opts)?;
+        return Ok((out, calls, None));
+    }
+    if opts.noise.is_some() {
+        return Err(Error::msg(
+            "--samples > 1 draws its own noise: it cannot replay injected noise",
+        ));
+    }
+    let text = confidence::repeat_batch(&text, n)?;
+    let image = confidence::repeat_batch(&image_latents, n)?;
+    let (out, calls) = denoise(bundle, dit, text, image, opts)?;
+    let a = confidence::agreement(&out.actions, &out.video, n)?;
+    let chosen = crate::diffusion::SampleOutput {
+        video: confidence::select(&out.video, n, &a.chosen)?,
+        actions: confidence::select(&out.actions, n, &a.chosen)?,
+        trace: out.trace,
+    };
+    Ok((chosen, calls, Some(a)))
+}
+
 /// Runs the whole pipeline on a batch of requests.
 pub fn predict(
     bundle: &Bundle,
@@ -354,7 +393,7 @@ pub fn predict(
 
     let t0 = Instant::now();
     let dit = load_dit(bundle, opts.dtype, dev)?;
-    let (out, model_calls) = denoise(bundle, &dit, text, image, opts)?;
+    let (out, model_calls, agreement) = denoise_samples(bundle, &dit, text, image, opts)?;
     drop(dit);
     let denoise_ms = ms(t0);
 
@@ -384,6 +423,7 @@ pub fn predict(
             total: ms(t_total),
         },
         model_calls,
+        agreement,
     })
 }
 

@@ -385,6 +385,7 @@ mod tests {
             robot_id: 0,
             model_calls: 1,
             timing: ServerTiming::default(),
+            confidence: None,
         }
     }
 

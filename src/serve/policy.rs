@@ -58,6 +58,17 @@ pub struct PolicyReply {
     pub robot_id: u32,
     pub model_calls: usize,
     pub timing: ServerTiming,
+    /// Agreement of the chunks when the server draws more than one per request (`--samples`).
+    pub confidence: Option<Confidence>,
+}
+
+/// One request's agreement (see `pipeline::confidence`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Confidence {
+    pub samples: usize,
+    pub confidence: f64,
+    pub action_spread: f64,
+    pub latent_spread: f64,
 }
 
 fn ms(t: Instant) -> f64 {
@@ -215,7 +226,14 @@ impl LoadedPolicy {
         let vae_encode_ms = ms(t0);
 
         let t0 = Instant::now();
-        let (out, model_calls) = pipeline::denoise(&self.bundle, &self.dit, text, image, &opts)?;
+        let (out, model_calls, agreement) =
+            pipeline::denoise_samples(&self.bundle, &self.dit, text, image, &opts)?;
+        let confidence = agreement.map(|a| Confidence {
+            samples: a.samples,
+            confidence: a.confidence[0],
+            action_spread: a.action_spread[0],
+            latent_spread: a.latent_spread[0],
+        });
         let denoise_ms = ms(t0);
 
         let raw: Vec<Vec<Vec<f32>>> = out.actions.to_vec3()?;
@@ -242,6 +260,7 @@ impl LoadedPolicy {
                 vae_encode_ms,
                 denoise_ms,
             },
+            confidence,
         })
     }
 }

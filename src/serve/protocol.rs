@@ -227,31 +227,47 @@ pub fn encode_step_reply(r: &StepReply, robot: &str) -> Vec<u8> {
     } else {
         mn::from_json(&serde_json::to_value(ServerTiming::default()).unwrap_or_default())
     };
-    mn::encode(&Value::Map(vec![
-        (s("actions"), mn::f32_matrix(&r.actions)),
-        (s("robot_actions"), mn::f32_matrix(&r.robot_actions)),
-        (s("raw_actions"), mn::f32_matrix(&c.raw_actions)),
-        (s("chunk"), mn::f32_matrix(&c.actions)),
-        (s("mode"), s(r.mode)),
-        (s("robot"), s(robot)),
-        (s("replanned"), Value::Boolean(r.replanned)),
-        (s("reset"), Value::Boolean(r.reset)),
-        (s("step"), Value::from(r.step)),
-        (s("queued"), Value::from(r.queued as u64)),
-        (s("server_timing"), timing),
+    mn::encode(&Value::Map(
+        vec![
+            (s("actions"), mn::f32_matrix(&r.actions)),
+            (s("robot_actions"), mn::f32_matrix(&r.robot_actions)),
+            (s("raw_actions"), mn::f32_matrix(&c.raw_actions)),
+            (s("chunk"), mn::f32_matrix(&c.actions)),
+            (s("mode"), s(r.mode)),
+            (s("robot"), s(robot)),
+            (s("replanned"), Value::Boolean(r.replanned)),
+            (s("reset"), Value::Boolean(r.reset)),
+            (s("step"), Value::from(r.step)),
+            (s("queued"), Value::from(r.queued as u64)),
+            (s("server_timing"), timing),
+            (
+                s("unnorm_key"),
+                c.unnorm_key.as_deref().map_or(Value::Nil, Value::from),
+            ),
+            (s("seed"), Value::from(c.seed)),
+            (s("robot_id"), Value::from(c.robot_id)),
+        ]
+        .into_iter()
+        .chain(confidence_entries(c))
+        .collect(),
+    ))
+}
+
+/// `confidence` (a map of samples, confidence, action_spread, latent_spread) when the server
+/// draws several chunks per request; absent otherwise, so the reply is unchanged.
+fn confidence_entries(r: &PolicyReply) -> Option<(Value, Value)> {
+    r.confidence.as_ref().map(|c| {
         (
-            s("unnorm_key"),
-            c.unnorm_key.as_deref().map_or(Value::Nil, Value::from),
-        ),
-        (s("seed"), Value::from(c.seed)),
-        (s("robot_id"), Value::from(c.robot_id)),
-    ]))
+            Value::from("confidence"),
+            mn::from_json(&serde_json::to_value(c).unwrap_or_default()),
+        )
+    })
 }
 
 /// The `/act` JSON of a closed-loop reply (same keys as [`encode_step_reply`]).
 pub fn act_step_reply(r: &StepReply, robot: &str, session: Option<&str>) -> serde_json::Value {
     let c = &r.chunk;
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "actions": r.actions,
         "robot_actions": r.robot_actions,
         "raw_actions": c.raw_actions,
@@ -268,7 +284,14 @@ pub fn act_step_reply(r: &StepReply, robot: &str, session: Option<&str>) -> serd
         "robot_id": c.robot_id,
         "model_calls": if r.replanned { c.model_calls } else { 0 },
         "server_timing": if r.replanned { c.timing.clone() } else { ServerTiming::default() },
-    })
+    });
+    if let (Some(cf), Some(m)) = (&c.confidence, v.as_object_mut()) {
+        m.insert(
+            "confidence".into(),
+            serde_json::to_value(cf).unwrap_or_default(),
+        );
+    }
+    v
 }
 
 fn timing_value(r: &PolicyReply) -> Value {
@@ -278,17 +301,22 @@ fn timing_value(r: &PolicyReply) -> Value {
 /// The reply frame: `actions` and `raw_actions` as `<f4` [K, D] ndarrays plus `server_timing`.
 pub fn encode_reply(r: &PolicyReply) -> Vec<u8> {
     let s = Value::from;
-    mn::encode(&Value::Map(vec![
-        (s("actions"), mn::f32_matrix(&r.actions)),
-        (s("raw_actions"), mn::f32_matrix(&r.raw_actions)),
-        (s("server_timing"), timing_value(r)),
-        (
-            s("unnorm_key"),
-            r.unnorm_key.as_deref().map_or(Value::Nil, Value::from),
-        ),
-        (s("seed"), Value::from(r.seed)),
-        (s("robot_id"), Value::from(r.robot_id)),
-    ]))
+    mn::encode(&Value::Map(
+        vec![
+            (s("actions"), mn::f32_matrix(&r.actions)),
+            (s("raw_actions"), mn::f32_matrix(&r.raw_actions)),
+            (s("server_timing"), timing_value(r)),
+            (
+                s("unnorm_key"),
+                r.unnorm_key.as_deref().map_or(Value::Nil, Value::from),
+            ),
+            (s("seed"), Value::from(r.seed)),
+            (s("robot_id"), Value::from(r.robot_id)),
+        ]
+        .into_iter()
+        .chain(confidence_entries(r))
+        .collect(),
+    ))
 }
 
 /// The metadata frame sent on connect.
@@ -431,7 +459,7 @@ pub fn parse_act_step(body: &[u8]) -> Result<(PolicyRequest, LoopKeys)> {
 
 /// The `/act` reply: `actions` [K][D] (robot units), `raw_actions`, `server_timing`, ...
 pub fn act_reply(r: &PolicyReply) -> serde_json::Value {
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "actions": r.actions,
         "raw_actions": r.raw_actions,
         "unnorm_key": r.unnorm_key,
@@ -439,12 +467,59 @@ pub fn act_reply(r: &PolicyReply) -> serde_json::Value {
         "robot_id": r.robot_id,
         "model_calls": r.model_calls,
         "server_timing": r.timing,
-    })
+    });
+    if let (Some(cf), Some(m)) = (&r.confidence, v.as_object_mut()) {
+        m.insert(
+            "confidence".into(),
+            serde_json::to_value(cf).unwrap_or_default(),
+        );
+    }
+    v
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn policy_reply(confidence: Option<super::super::policy::Confidence>) -> PolicyReply {
+        PolicyReply {
+            actions: vec![vec![0.5; 7]; 2],
+            raw_actions: vec![vec![0.1; 7]; 2],
+            unnorm_key: None,
+            action_order: Default::default(),
+            seed: 1,
+            robot_id: 7,
+            model_calls: 4,
+            timing: ServerTiming::default(),
+            confidence,
+        }
+    }
+
+    /// `confidence` appears in both reply formats exactly when the server drew several chunks.
+    #[test]
+    fn replies_carry_confidence_only_when_present() {
+        let plain = policy_reply(None);
+        assert!(act_reply(&plain).get("confidence").is_none());
+        let v = mn::decode(&encode_reply(&plain)).unwrap();
+        assert!(mn::map_get(v.as_map().unwrap(), "confidence").is_none());
+        let c = super::super::policy::Confidence {
+            samples: 3,
+            confidence: 0.8,
+            action_spread: 0.25,
+            latent_spread: 0.5,
+        };
+        let with = policy_reply(Some(c));
+        let j = act_reply(&with);
+        assert_eq!(j["confidence"]["samples"], 3);
+        assert_eq!(j["confidence"]["confidence"], 0.8);
+        let v = mn::decode(&encode_reply(&with)).unwrap();
+        let m = mn::map_get(v.as_map().unwrap(), "confidence").unwrap();
+        let spread = mn::map_get(m.as_map().unwrap(), "action_spread").unwrap();
+        assert_eq!(spread.as_f64(), Some(0.25));
+        // The existing keys are unchanged.
+        assert_eq!(j["model_calls"], 4);
+        assert!(mn::map_get(v.as_map().unwrap(), "actions").is_some());
+    }
 
     fn obs(entries: Vec<(&str, Value)>) -> Vec<u8> {
         mn::encode(&Value::Map(
