@@ -1,10 +1,14 @@
-//! `videovla train --config RECIPE [--set k=v ...] [--run-dir DIR] [--resume RUN_DIR]`.
+//! `videovla train --config RECIPE [--set k=v ...] [--run-dir DIR] [--resume RUN_DIR]`; one
+//! rank of a multi-GPU job when `RANK`, `WORLD_SIZE` and `LOCAL_RANK` are set (`--rendezvous`).
 
 use super::GlobalOpts;
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::PathBuf;
-use videovla::train::{train, TrainConfig, TrainOptions};
+use std::time::Duration;
+use videovla::device::DeviceSpec;
+use videovla::train::dist::{self, DistConfig};
+use videovla::train::{train_on, TrainConfig, TrainOptions};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -25,10 +29,17 @@ pub struct TrainArgs {
     /// Print the resolved recipe as JSON and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Multi-GPU runs (one process per GPU, with torchrun's RANK, WORLD_SIZE and LOCAL_RANK
+    /// set): a file every rank can read, where rank 0 publishes the NCCL id. It must not
+    /// exist when rank 0 starts; rank 0 removes it once all ranks joined.
+    #[arg(long, value_name = "FILE", env = "VIDEOVLA_RENDEZVOUS")]
+    pub rendezvous: Option<PathBuf>,
+    /// Seconds a rank above 0 waits for the rendezvous file.
+    #[arg(long, value_name = "SECS", default_value_t = 600)]
+    pub rendezvous_timeout: u64,
 }
 
 pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
-    let rt = g.runtime()?;
     let (recipe, run_dir, resume) = match &a.resume {
         Some(dir) => {
             let latest = videovla::train::checkpoint::latest(dir)?
@@ -55,19 +66,49 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
     } else {
         vec![]
     };
+    let job = DistConfig::from_env()?;
+    let device = match job {
+        None => g.runtime()?.device,
+        Some(j) => rank_device(g, &j)?,
+    };
+    let ranks = match job {
+        None => None,
+        Some(j) => {
+            let file = a.rendezvous.as_deref().with_context(|| {
+                format!(
+                    "RANK={} WORLD_SIZE={}: a multi-GPU run needs --rendezvous FILE (or \
+                     VIDEOVLA_RENDEZVOUS), a path every rank can read",
+                    j.rank, j.world_size
+                )
+            })?;
+            let timeout = Duration::from_secs(a.rendezvous_timeout);
+            Some(dist::connect(&j, &device, file, timeout)?)
+        }
+    };
     let t0 = std::time::Instant::now();
-    let s = train(
+    let s = train_on(
         recipe,
         &overrides,
         &TrainOptions {
             run_dir: run_dir.clone(),
             resume,
-            device: rt.device.clone(),
+            device,
             progress: !g.quiet,
             fault: None,
         },
+        ranks.as_deref(),
     )
     .with_context(|| format!("training into {}", run_dir.display()))?;
+    if let Some(j) = job.filter(|j| j.rank > 0) {
+        println!(
+            "rank {} of {}: trained {} steps in {:.1} s (rank 0 reports and writes the run)",
+            j.rank,
+            j.world_size,
+            s.steps,
+            t0.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
     println!(
         "trained {} steps in {:.1} s ({} trainable / {} frozen DiT parameters, {} non-finite steps skipped)",
         s.steps,
@@ -96,4 +137,16 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
     println!("metrics: {}", run_dir.join("metrics.jsonl").display());
     println!("plot: {}", run_dir.join("loss.png").display());
     Ok(())
+}
+
+/// A rank's device: `cuda:LOCAL_RANK` unless `--device` names a GPU (NCCL runs on CUDA only).
+fn rank_device(g: &GlobalOpts, j: &DistConfig) -> Result<candle_core::Device> {
+    let spec: DeviceSpec = g.device.parse()?;
+    let spec = match spec {
+        DeviceSpec::Cpu => DeviceSpec::Cuda(j.local_rank),
+        // Bare `cuda` (= cuda:0) means "this rank's GPU"; `cuda:N` is taken as given.
+        DeviceSpec::Cuda(_) if !g.device.contains(':') => DeviceSpec::Cuda(j.local_rank),
+        s => s,
+    };
+    Ok(spec.open()?)
 }

@@ -5,12 +5,13 @@
 //! (`step`, shared with `videovla bench train`), validation (`eval`), trainable/frozen
 //! parameters (`params`), AdamW + clipping + accumulation (`optim`), the LR schedule (`lr`),
 //! atomic checkpoints (`checkpoint`), `metrics.jsonl` (`metrics`) with its TensorBoard twin
-//! (`tensorboard`) and `loss.png` (`plot`).
+//! (`tensorboard`) and `loss.png` (`plot`); data-parallel ranks over NCCL (`dist`).
 
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod datasets;
+pub mod dist;
 pub mod engine;
 pub mod eval;
 pub mod latent_source;
@@ -30,4 +31,4 @@ pub mod text;
 pub mod trainer;
 
 pub use config::TrainConfig;
-pub use trainer::{train, TrainOptions, TrainSummary};
+pub use trainer::{train, train_on, TrainOptions, TrainSummary};

@@ -1,11 +1,13 @@
 //! One optimiser step, shared by `videovla train` and `videovla bench train`: per micro-batch
 //! loss → backward → gradient accumulation (mean over micro-batches), then global-norm
-//! clipping (`torch.nn.utils.clip_grad_norm_`) → AdamW. A non-finite loss or gradient norm
+//! clipping (`torch.nn.utils.clip_grad_norm_`) → AdamW; data-parallel ranks average their
+//! gradients before the clipping ([`step_distributed`]). A non-finite loss or gradient norm
 //! applies nothing and is reported, so the caller decides (the trainer skips and counts it).
 
+use super::dist::{bucket, GradReducer};
 use super::optim::{clip_grad_norm, global_norm, AdamW, GradAccum};
-use crate::Result;
-use candle_core::{DType, Tensor};
+use crate::{Error, Result};
+use candle_core::{DType, Device, Tensor};
 use std::time::Instant;
 
 /// The loss of one micro-batch.
@@ -35,7 +37,7 @@ pub struct StepStats {
     pub action_loss: f64,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
-    /// Seconds in [loss (forward), backward + accumulation, clipping + AdamW].
+    /// Seconds in [loss (forward), backward + accumulation, all-reduce + clipping + AdamW].
     pub phase_s: [f64; 3],
 }
 
@@ -53,11 +55,37 @@ pub enum StepOutcome {
 pub fn step(
     opt: &mut AdamW,
     o: &StepOptions,
+    micro: impl FnMut(usize) -> Result<MicroLoss>,
+) -> Result<StepOutcome> {
+    run(opt, o, None, micro)
+}
+
+/// One data-parallel step: this rank's micro-batches as [`step`], then the losses and a
+/// non-finite flag are summed over the ranks (so every rank takes the same decision: a
+/// non-finite loss anywhere skips the update everywhere, and no rank leaves a collective
+/// the others wait in), then the gradients are averaged over the ranks in buckets
+/// ([`bucket::mean_over_ranks`], as torch DDP) before the clipping and AdamW every rank
+/// applies identically. A rank stops computing after its own non-finite loss but still
+/// joins the flag reduction.
+pub fn step_distributed(
+    opt: &mut AdamW,
+    o: &StepOptions,
+    reducer: &dyn GradReducer,
+    micro: impl FnMut(usize) -> Result<MicroLoss>,
+) -> Result<StepOutcome> {
+    run(opt, o, Some(reducer), micro)
+}
+
+fn run(
+    opt: &mut AdamW,
+    o: &StepOptions,
+    reducer: Option<&dyn GradReducer>,
     mut micro: impl FnMut(usize) -> Result<MicroLoss>,
 ) -> Result<StepOutcome> {
     let mut phase_s = [0f64; 3];
     let mut acc = GradAccum::new(opt.vars().len());
-    let mut sums = (0.0, 0.0, 0.0);
+    let mut sums = [0f64; 3];
+    let mut local_bad = None;
     for j in 0..o.grad_accum.max(1) {
         let t0 = Instant::now();
         let l = micro(j)?;
@@ -65,13 +93,12 @@ pub fn step(
         let t1 = Instant::now();
         phase_s[0] += (t1 - t0).as_secs_f64();
         if !total.is_finite() {
-            return Ok(StepOutcome::NonFinite {
-                what: format!("loss {total} (micro-batch {j})"),
-            });
+            local_bad = Some(format!("loss {total} (micro-batch {j})"));
+            break;
         }
-        sums.0 += total;
-        sums.1 += l.video;
-        sums.2 += l.action;
+        sums[0] += total;
+        sums[1] += l.video;
+        sums[2] += l.action;
         let grads = l.total.backward()?;
         acc.add(
             opt.vars()
@@ -82,7 +109,51 @@ pub fn step(
         phase_s[1] += t1.elapsed().as_secs_f64();
     }
     let t2 = Instant::now();
-    let mut g = acc.mean(opt.vars())?;
+    let mut a = o.grad_accum.max(1) as f64;
+    let mut g = match reducer {
+        None => {
+            if let Some(what) = local_bad {
+                return Ok(StepOutcome::NonFinite { what });
+            }
+            acc.mean(opt.vars())?
+        }
+        Some(red) => {
+            let dev = opt
+                .vars()
+                .first()
+                .map_or(Device::Cpu, |(_, v)| v.device().clone());
+            let flags = [
+                f64::from(u8::from(local_bad.is_some())),
+                sums[0],
+                sums[1],
+                sums[2],
+            ];
+            let all = red
+                .all_reduce_sum(&Tensor::new(&flags, &dev)?)?
+                .to_vec1::<f64>()?;
+            if all.len() != flags.len() {
+                return Err(Error::msg(format!(
+                    "all-reduce of the step's losses: {} values back for {}",
+                    all.len(),
+                    flags.len()
+                )));
+            }
+            if all[0] > 0.0 {
+                let what = local_bad.unwrap_or_else(|| {
+                    format!(
+                        "loss on {} of {} ranks (rank {} was finite)",
+                        all[0],
+                        red.world_size(),
+                        red.rank()
+                    )
+                });
+                return Ok(StepOutcome::NonFinite { what });
+            }
+            sums = [all[1], all[2], all[3]];
+            a *= red.world_size() as f64;
+            bucket::mean_over_ranks(&acc.mean(opt.vars())?, red, bucket::DEFAULT_BUCKET_BYTES)?
+        }
+    };
     let grad_norm = match o.clip {
         Some(c) => clip_grad_norm(&mut g, c)?,
         None => global_norm(&g)?,
@@ -94,11 +165,10 @@ pub fn step(
     }
     opt.step(&g, o.lr)?;
     phase_s[2] = t2.elapsed().as_secs_f64();
-    let a = o.grad_accum.max(1) as f64;
     Ok(StepOutcome::Applied(StepStats {
-        loss: sums.0 / a,
-        video_loss: sums.1 / a,
-        action_loss: sums.2 / a,
+        loss: sums[0] / a,
+        video_loss: sums[1] / a,
+        action_loss: sums[2] / a,
         grad_norm,
         phase_s,
     }))
@@ -189,5 +259,161 @@ mod tests {
         let (out, w, _) = run(&o, &[f32::INFINITY, 1.0, 1.0]);
         assert!(matches!(out, StepOutcome::NonFinite { .. }), "{out:?}");
         assert_eq!(w, vec![1.0, 1.0]);
+    }
+
+    /// A test-only job of `world` ranks as threads: each deposits its tensor, all wait, each
+    /// sums the deposits in rank order, all wait again before the next call.
+    struct Threads {
+        rank: usize,
+        world: usize,
+        slots: std::sync::Arc<(std::sync::Mutex<Vec<Option<Tensor>>>, std::sync::Barrier)>,
+    }
+
+    impl GradReducer for Threads {
+        fn rank(&self) -> usize {
+            self.rank
+        }
+        fn world_size(&self) -> usize {
+            self.world
+        }
+        fn all_reduce_sum(&self, t: &Tensor) -> Result<Tensor> {
+            let (slots, barrier) = &*self.slots;
+            slots.lock().unwrap()[self.rank] = Some(t.clone());
+            barrier.wait();
+            let sum = slots
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|x| x.clone().expect("every rank deposited"))
+                .reduce(|a, b| (a + b).unwrap())
+                .expect("world >= 1");
+            barrier.wait();
+            Ok(sum)
+        }
+    }
+
+    fn job(world: usize) -> Vec<Threads> {
+        let slots = std::sync::Arc::new((
+            std::sync::Mutex::new(vec![None; world]),
+            std::sync::Barrier::new(world),
+        ));
+        (0..world)
+            .map(|rank| Threads {
+                rank,
+                world,
+                slots: slots.clone(),
+            })
+            .collect()
+    }
+
+    /// AdamW whose update depends on the gradient's scale (large eps), over `steps` steps of
+    /// loss_j = sum(c_j * w^2) with this rank's micro-batch coefficient vectors `coefs`.
+    fn train(
+        coefs: &[[f32; 3]],
+        grad_accum: usize,
+        steps: usize,
+        reducer: Option<&dyn GradReducer>,
+    ) -> (Vec<StepOutcome>, Vec<u32>, usize) {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::new(&[1f32, -2.0, 0.5], &dev).unwrap()).unwrap();
+        let p = AdamWParams {
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: 0.5,
+            weight_decay: 0.1,
+        };
+        let mut opt = AdamW::new(vec![("w".into(), w.clone())], p).unwrap();
+        let o = StepOptions {
+            lr: 0.1,
+            grad_accum,
+            clip: Some(3.0),
+        };
+        let mut calls = 0;
+        let mut outs = Vec::new();
+        for _ in 0..steps {
+            let micro = |j: usize| {
+                calls += 1;
+                let c = Tensor::new(&coefs[j], &dev)?;
+                let total = (w.as_tensor().sqr()? * c)?.sum_all()?;
+                Ok(MicroLoss {
+                    video: 0.0,
+                    action: 0.0,
+                    total,
+                })
+            };
+            let out = match reducer {
+                Some(r) => step_distributed(&mut opt, &o, r, micro),
+                None => step(&mut opt, &o, micro),
+            };
+            outs.push(out.unwrap());
+        }
+        let bits = w
+            .as_tensor()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect();
+        (outs, bits, calls)
+    }
+
+    #[test]
+    fn two_ranks_apply_the_update_of_one_process_with_their_mean_gradient() {
+        let c = [[1.0f32, 0.5, -3.0], [0.25, 4.0, 2.0]];
+        let single = train(&c, 2, 3, None);
+        let ranks: Vec<_> = std::thread::scope(|s| {
+            let hs: Vec<_> = job(2)
+                .into_iter()
+                .map(|r| {
+                    let mine = [c[r.rank]];
+                    s.spawn(move || train(&mine, 1, 3, Some(&r as &dyn GradReducer)))
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (rank, (outs, bits, _)) in ranks.iter().enumerate() {
+            assert_eq!(
+                bits, &single.1,
+                "rank {rank}: weights differ from one process"
+            );
+            for (o, s) in outs.iter().zip(&single.0) {
+                let (StepOutcome::Applied(o), StepOutcome::Applied(s)) = (o, s) else {
+                    panic!("{o:?} / {s:?}");
+                };
+                assert_eq!((o.loss, o.grad_norm), (s.loss, s.grad_norm), "rank {rank}");
+            }
+        }
+        // The job's update is not one rank's own: alone, rank 0 lands elsewhere.
+        assert_ne!(train(&[c[0]], 1, 3, None).1, single.1);
+    }
+
+    #[test]
+    fn a_non_finite_loss_on_one_rank_skips_the_step_on_every_rank() {
+        let good = [[1.0f32, 1.0, 1.0], [2.0, 2.0, 2.0]];
+        let bad = [[f32::NAN, 1.0, 1.0], [2.0, 2.0, 2.0]];
+        let start: Vec<u32> = [1f32, -2.0, 0.5].iter().map(|x| x.to_bits()).collect();
+        let ranks: Vec<_> = std::thread::scope(|s| {
+            let hs: Vec<_> = job(2)
+                .into_iter()
+                .map(|r| {
+                    let mine = if r.rank == 1 { bad } else { good };
+                    s.spawn(move || train(&mine, 2, 1, Some(&r as &dyn GradReducer)))
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (rank, (outs, bits, calls)) in ranks.iter().enumerate() {
+            let StepOutcome::NonFinite { what } = &outs[0] else {
+                panic!("rank {rank}: {:?}", outs[0]);
+            };
+            assert_eq!(bits, &start, "rank {rank}: weights changed");
+            if rank == 1 {
+                assert!(what.contains("micro-batch 0"), "{what}");
+                assert_eq!(*calls, 1, "no micro-batch after the local non-finite one");
+            } else {
+                assert!(what.contains("1 of 2 ranks"), "{what}");
+                assert_eq!(*calls, 2);
+            }
+        }
     }
 }

@@ -8,6 +8,14 @@
 //! moments and the [`TrainerState`], and a resumed run reproduces the uninterrupted one bit for
 //! bit (same device and thread count).
 //!
+//! Data parallel ([`train_on`] with a [`GradReducer`]): rank r of W draws samples
+//! `[first + r·B, first + (r+1)·B)` of each micro-batch's global window of W·B (so the job
+//! draws what one process with batch W·B would), its timesteps from its stratum of the
+//! schedule and its noise from its own seeds; the ranks average gradients before identical
+//! AdamW steps. Rank 0 alone writes the run directory (recipe, metrics, TensorBoard,
+//! checkpoints, plot), validates and shows the bar; every rank reads the recipe and the
+//! resume state.
+//!
 //! Non-finite steps: a step whose loss or gradient norm is not finite applies nothing and is
 //! counted; `max_consecutive_nonfinite` of them in a row stop the run with an error naming the
 //! step. No checkpoint is written during such a run of steps (so pruning never drops the last
@@ -16,6 +24,7 @@
 use super::checkpoint::{self, CheckpointData, FaultHook, TrainerState};
 use super::config::TrainConfig;
 use super::datasets::Datasets;
+use super::dist::{GradReducer, Shard};
 use super::engine::{mean_f64, scalar, Engine};
 use super::eval::Validation;
 use super::latent_source::{self, ComponentDirs};
@@ -29,6 +38,7 @@ use super::source::{OnTheFly, WindowSource};
 use super::step::{self, StepOptions, StepOutcome};
 use super::text::TextEmbeddings;
 use crate::bundle::NORM_STATS_FILE;
+use crate::diffusion::TimestepSampling;
 use crate::models::vae::{AutoencoderKLCogVideoX, VaeParts};
 use crate::{Error, Result};
 use candle_core::{DType, Device};
@@ -75,14 +85,19 @@ pub struct TrainSummary {
 
 /// The recipe, the checkpoint to resume from and its state: `--resume` continues `latest`
 /// (with `overrides` applied to its recipe); a fresh run refuses a directory holding a run.
+/// Only the `lead` rank creates the directory and clears incomplete checkpoints (the others
+/// read, and take the same decisions from the same files).
 fn open_run(
     recipe: TrainConfig,
     overrides: &[String],
     o: &TrainOptions,
+    lead: bool,
 ) -> Result<(TrainConfig, Option<(PathBuf, TrainerState)>)> {
     let run_dir = &o.run_dir;
-    std::fs::create_dir_all(run_dir).map_err(|e| Error::io(run_dir, e))?;
-    checkpoint::remove_stale_temps(run_dir)?;
+    if lead {
+        std::fs::create_dir_all(run_dir).map_err(|e| Error::io(run_dir, e))?;
+        checkpoint::remove_stale_temps(run_dir)?;
+    }
     let latest = checkpoint::latest(run_dir)?;
     if !o.resume {
         if latest.is_some() {
@@ -108,13 +123,15 @@ fn open_run(
     Ok((r, Some((dir, st))))
 }
 
-/// The frozen VAE encoder, the objective and the DiT parameters (from `init` or `resume`).
+/// The frozen VAE encoder, the objective (timesteps from this rank's stratum) and the DiT
+/// parameters (from `init` or `resume`).
 fn build_engine<'a>(
     r: &'a TrainConfig,
     dev: &'a Device,
     compute: DType,
     comps: &Components,
     resume: Option<&Path>,
+    shard: Shard,
 ) -> Result<Engine<'a>> {
     let vae_dtype = if dev.is_cpu() { DType::F32 } else { compute };
     // Training only encodes: the decoder is never built.
@@ -122,12 +139,19 @@ fn build_engine<'a>(
     let weights = resume.map(|d| d.join(checkpoint::MODEL_FILE));
     let init = setup::initial_state(r, weights.as_deref())?;
     let params = TrainParams::new(init, r.trainable.patterns.clone(), r.seed, compute);
+    let mut objective = setup::objective(r)?;
+    if let TimestepSampling::Stratified { .. } = objective.sampling {
+        objective.sampling = TimestepSampling::Stratified {
+            rank: shard.rank,
+            world_size: shard.world_size,
+        };
+    }
     Ok(Engine {
         r,
         dev,
         compute,
         vae,
-        objective: setup::objective(r)?,
+        objective,
         params,
         memo: std::sync::Mutex::new(HashMap::new()),
     })
@@ -164,11 +188,25 @@ fn progress_bar(show: bool, len: usize, pos: usize) -> indicatif::ProgressBar {
     bar
 }
 
-/// Runs (or resumes) a training run.
+/// Runs (or resumes) a training run in this process alone.
 pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Result<TrainSummary> {
+    train_on(recipe, overrides, o, None)
+}
+
+/// Runs (or resumes) a training run as one rank of a data-parallel job (`ranks`: the job's
+/// collective; None = this process alone). Every rank runs this with the same recipe, run
+/// directory and options.
+pub fn train_on(
+    recipe: TrainConfig,
+    overrides: &[String],
+    o: &TrainOptions,
+    ranks: Option<&dyn GradReducer>,
+) -> Result<TrainSummary> {
     let t_start = Instant::now();
     let run_dir = &o.run_dir;
-    let (r, resumed) = open_run(recipe, overrides, o)?;
+    let shard = Shard::of(ranks);
+    let lead = shard.rank == 0;
+    let (r, resumed) = open_run(recipe, overrides, o, lead)?;
     let resume_from = resumed.as_ref().map(|(d, _)| d.clone());
     let dev = &o.device;
     let compute = setup::compute_dtype(&r, dev)?;
@@ -207,7 +245,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
             augment: r.data.augment.clone(),
         }),
     };
-    let engine = build_engine(&r, dev, compute, &comps, resume_from.as_deref())?;
+    let engine = build_engine(&r, dev, compute, &comps, resume_from.as_deref(), shard)?;
     drop(engine.model()?); // registers the Vars
     let vars = engine.params.trainable();
     if vars.is_empty() {
@@ -218,10 +256,15 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
         ));
     }
     let (n_train, n_frozen) = engine.params.counts();
-    tracing::info!(
-        "DiT: {n_train} trainable, {n_frozen} frozen parameters; effective batch {}",
-        r.effective_batch()
-    );
+    let job_batch = r.effective_batch() * shard.world_size;
+    if lead {
+        tracing::info!(
+            "DiT: {n_train} trainable, {n_frozen} frozen parameters; effective batch {job_batch} \
+             ({} per rank x {} ranks)",
+            r.effective_batch(),
+            shard.world_size
+        );
+    }
     let mut opt = AdamW::new(
         vars,
         AdamWParams {
@@ -250,14 +293,19 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
             recipe: r.clone(),
         },
     };
-    let log = MetricsLog::open(run_dir, resume_from.as_ref().map(|_| state.step))?;
-    let recipe_path = run_dir.join("recipe.json");
-    crate::util::fs::write_atomic(&recipe_path, (r.to_json_pretty() + "\n").as_bytes())?;
     let config_json = comps.config.to_json_pretty() + "\n";
-    let validation = Validation::new(&engine, &mut data, &mut text)?;
-    report_latent_scale(&engine, &mut data)?;
+    let (log, validation) = if lead {
+        let log = MetricsLog::open(run_dir, resume_from.as_ref().map(|_| state.step))?;
+        let recipe_path = run_dir.join("recipe.json");
+        crate::util::fs::write_atomic(&recipe_path, (r.to_json_pretty() + "\n").as_bytes())?;
+        let validation = Validation::new(&engine, &mut data, &mut text)?;
+        report_latent_scale(&engine, &mut data)?;
+        (Some(log), validation)
+    } else {
+        (None, None)
+    };
 
-    let bar = progress_bar(o.progress, r.max_steps, state.step);
+    let bar = progress_bar(o.progress && lead, r.max_steps, state.step);
     let mut interval_t = Instant::now();
     let mut interval_samples = 0usize;
     let mut last_loss = None;
@@ -274,13 +322,24 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
             grad_accum: r.grad_accum,
             clip: r.clip_grad_norm,
         };
+        let first = state.samples_drawn;
         let samples = &mut state.samples_drawn;
-        let outcome = step::step(&mut opt, &opts, |micro| {
-            let b = source.batch(&mut data, &mut text, *samples, r.batch_size, dev)?;
-            *samples += r.batch_size as u64;
-            let seed = mix(&[r.seed, seed::STEP, step as u64, micro as u64]);
-            engine.loss(&dit, &b, seed, true)
-        })?;
+        let draw = |micro| {
+            let mine = shard.samples(*samples, r.batch_size);
+            let b = source.batch(&mut data, &mut text, mine.start, r.batch_size, dev)?;
+            *samples += shard.stride(r.batch_size);
+            engine.loss(&dit, &b, shard.step_seed(r.seed, step, micro), true)
+        };
+        let outcome = match ranks {
+            None => step::step(&mut opt, &opts, draw)?,
+            Some(red) => {
+                let out = step::step_distributed(&mut opt, &opts, red, draw)?;
+                // Ranks may stop at different micro-batches of a skipped step: the stream
+                // advances by the whole step on every rank.
+                state.samples_drawn = first + shard.stride(r.batch_size) * r.grad_accum as u64;
+                out
+            }
+        };
         drop(dit);
         state.step += 1;
         let s = state.step;
@@ -313,7 +372,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
                 }
             }
         }
-        interval_samples += r.effective_batch();
+        interval_samples += job_batch;
         bar.inc(1);
         if s % r.log_every == 0 || s == r.max_steps {
             let mut rec = state.interval.take(s, lr, state.skipped_nonfinite);
@@ -324,12 +383,14 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
                 "loss {:.4} (video {:.4} action {:.4}) lr {:.2e} |g| {:.3} {:.2} samples/s",
                 rec.loss, rec.video_loss, rec.action_loss, lr, rec.grad_norm, rec.samples_per_s
             );
-            if o.progress {
-                bar.set_message(msg);
-            } else {
-                tracing::info!("step {s}: {msg}");
+            if let Some(log) = &log {
+                if o.progress {
+                    bar.set_message(msg);
+                } else {
+                    tracing::info!("step {s}: {msg}");
+                }
+                log.append(&rec)?;
             }
-            log.append(&rec)?;
             interval_t = Instant::now();
             interval_samples = 0;
         }
@@ -349,7 +410,9 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
                     v.mean_action_mse.map_or("-".into(), |x| format!("{x:.5}")),
                 )
             });
-            log.append(&v)?;
+            if let Some(log) = &log {
+                log.append(&v)?;
+            }
             last_val = Some(v);
         }
         if s % r.checkpoint.every == 0 || s == r.max_steps {
@@ -357,6 +420,11 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
                 bar.suspend(|| tracing::warn!("step {s}: no checkpoint after a non-finite step"));
                 continue;
             }
+            let Some(log) = &log else {
+                // Rank 0 writes this checkpoint.
+                last_ckpt = Some(run_dir.join(checkpoint::step_dir_name(s)));
+                continue;
+            };
             state.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
             let model = engine.params.state_dict()?;
             let data_ref = CheckpointData {
@@ -368,7 +436,7 @@ pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Res
             };
             let keep = r.checkpoint.keep_last;
             let dir = checkpoint::save(run_dir, &data_ref, keep, o.fault.as_ref())?;
-            write_run_plot(run_dir, &log, &name)?;
+            write_run_plot(run_dir, log, &name)?;
             bar.suspend(|| tracing::info!("checkpoint {}", dir.display()));
             last_ckpt = Some(dir);
         }
