@@ -67,13 +67,10 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
         vec![]
     };
     let job = DistConfig::from_env()?;
-    let device = match job {
-        None => g.runtime()?.device,
-        Some(j) => rank_device(g, &j)?,
-    };
-    let ranks = match job {
-        None => None,
+    let (device, ranks) = match job {
+        None => (g.runtime()?.device, None),
         Some(j) => {
+            dist::require_nccl(&j)?;
             let file = a.rendezvous.as_deref().with_context(|| {
                 format!(
                     "RANK={} WORLD_SIZE={}: a multi-GPU run needs --rendezvous FILE (or \
@@ -81,8 +78,10 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
                     j.rank, j.world_size
                 )
             })?;
+            let device = rank_device(g, &j)?;
             let timeout = Duration::from_secs(a.rendezvous_timeout);
-            Some(dist::connect(&j, &device, file, timeout)?)
+            let ranks = dist::connect(&j, &device, file, timeout)?;
+            (device, Some(ranks))
         }
     };
     let t0 = std::time::Instant::now();

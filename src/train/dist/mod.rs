@@ -149,6 +149,25 @@ impl Shard {
     }
 }
 
+/// Ok when this build can join a data-parallel job (feature `nccl`); otherwise the error
+/// saying how to rebuild.
+pub fn require_nccl(cfg: &DistConfig) -> Result<()> {
+    if cfg!(feature = "nccl") {
+        Ok(())
+    } else {
+        Err(no_nccl(cfg))
+    }
+}
+
+fn no_nccl(cfg: &DistConfig) -> Error {
+    Error::msg(format!(
+        "RANK={} WORLD_SIZE={}: data-parallel training needs NCCL, and this videovla was built \
+         without it (rebuild with `cargo build --release --features nccl`, which needs the CUDA \
+         toolkit and NCCL)",
+        cfg.rank, cfg.world_size
+    ))
+}
+
 /// Connects this rank to the job over NCCL on `dev` (a CUDA device), the NCCL id passing
 /// through the rendezvous file (rank 0 writes it; the others wait up to `timeout`).
 pub fn connect(
@@ -166,12 +185,7 @@ pub fn connect(
     #[cfg(not(feature = "nccl"))]
     {
         let _ = (dev, rendezvous, timeout);
-        Err(Error::msg(format!(
-            "RANK={} WORLD_SIZE={}: data-parallel training needs NCCL, and this videovla was \
-             built without it (rebuild with `cargo build --release --features nccl`, which \
-             needs the CUDA toolkit and NCCL)",
-            cfg.rank, cfg.world_size
-        )))
+        Err(no_nccl(cfg))
     }
 }
 
