@@ -5,7 +5,7 @@
 //! its bandwidth; the bound keeps the extra memory at one bucket. Packing is plain candle
 //! tensor ops, so it runs on any device.
 
-use super::GradReducer;
+use super::job::GradReducer;
 use crate::{Error, Result};
 use candle_core::{DType, Tensor};
 use std::ops::Range;

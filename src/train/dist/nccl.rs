@@ -3,7 +3,8 @@
 //! leave the GPU. A tensor reaches NCCL through a [`CustomOp1`] whose CUDA forward hands its
 //! buffer to `ncclAllReduce` (sum) into a fresh buffer of the same size.
 
-use super::{rendezvous, DistConfig, GradReducer};
+use super::job::{DistConfig, GradReducer};
+use super::rendezvous;
 use crate::{Error, Result};
 use candle_core::cuda_backend::cudarc::nccl::safe::{Comm, Id, ReduceOp};
 use candle_core::cuda_backend::CudaStorageSlice;
