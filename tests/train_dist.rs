@@ -170,12 +170,11 @@ fn the_launch_contract_fails_clearly() {
     );
     assert!(!ok && err.contains("RANK=3 with WORLD_SIZE=2"), "{err}");
     let full = [("RANK", "1"), ("WORLD_SIZE", "2"), ("LOCAL_RANK", "1")];
-    let (ok, err) = train_cmd(&full, &["--rendezvous", "/nonexistent/rdzv"]);
-    assert!(!ok);
     if cfg!(feature = "nccl") {
-        let (_, err) = train_cmd(&full, &[]);
-        assert!(err.contains("needs --rendezvous FILE"), "{err}");
+        let (ok, err) = train_cmd(&full, &[]);
+        assert!(!ok && err.contains("needs --rendezvous FILE"), "{err}");
     } else {
-        assert!(err.contains("--features nccl"), "{err}");
+        let (ok, err) = train_cmd(&full, &["--rendezvous", "/nonexistent/rdzv"]);
+        assert!(!ok && err.contains("--features nccl"), "{err}");
     }
 }
