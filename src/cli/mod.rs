@@ -30,6 +30,7 @@ mod serve;
 mod stats;
 mod tokenize;
 mod train;
+mod train_vae;
 
 pub use opts::{ComponentIo, ConfigOpts, GlobalOpts, SetOpts};
 
@@ -89,6 +90,8 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Train or fine-tune the DiT (recipes: demo, oxe-pretrain, finetune); resumable.
     Train(train::TrainArgs),
+    /// Train or fine-tune the CogVideoX VAE on dataset clips (recipe: demo-vae); resumable.
+    TrainVae(train_vae::TrainVaeArgs),
     /// Fold LoRA adapters into the base weights: W' = W + (alpha/r)·B·A; writes a plain checkpoint.
     MergeLora(merge_lora::MergeLoraArgs),
     /// Imagination-execution motion similarity of two videos (tracked foreground trajectories,
@@ -143,6 +146,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Schedule(a) => schedule::run(&cli.global, a),
         Command::Serve(a) => serve::run(&cli.global, a),
         Command::Train(a) => train::run(&cli.global, a),
+        Command::TrainVae(a) => train_vae::run(&cli.global, a),
         Command::MergeLora(a) => merge_lora::run(&cli.global, a),
         Command::MotionSimilarity(a) => motion_similarity::run(&cli.global, a),
         Command::HelpDev => {

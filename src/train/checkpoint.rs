@@ -104,34 +104,52 @@ pub fn save(
              latest stays {kept}); lower optimizer.lr"
         )));
     }
+    publish(run_dir, step, keep_last, fault, |tmp, fault| {
+        write_safetensors(&tmp.join(MODEL_FILE), d.model)?;
+        fault(SavePoint::WeightsWritten)?;
+        write_atomic_with(&tmp.join(OPTIMIZER_FILE), |p| d.optimizer.save(p))?;
+        let stats =
+            serde_json::to_string_pretty(d.norm_stats).map_err(|e| Error::msg(e.to_string()))?;
+        let state = serde_json::to_string_pretty(d.state).map_err(|e| Error::msg(e.to_string()))?;
+        write_files(
+            tmp,
+            &[
+                (crate::bundle::CONFIG_FILE, d.config_json.clone()),
+                (crate::bundle::NORM_STATS_FILE, stats + "\n"),
+                (STATE_FILE, state + "\n"),
+            ],
+        )
+    })
+}
+
+/// Writes and fsyncs text files into `dir`.
+pub fn write_files(dir: &Path, files: &[(&str, String)]) -> Result<()> {
+    for (name, text) in files {
+        let p = dir.join(name);
+        std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
+        sync_file(&p)?;
+    }
+    Ok(())
+}
+
+/// The crash-safe publication of checkpoint `step` shared by the trainers: `write` fills a
+/// fresh temp directory (calling the fault hook it is given once the weights are written),
+/// which is fsync'd and renamed to `RUN_DIR/step-N`; then `latest` names it and old
+/// checkpoints are pruned. `write` must leave [`STATE_FILE`] in it (what `latest` checks).
+pub fn publish(
+    run_dir: &Path,
+    step: usize,
+    keep_last: usize,
+    fault: Option<&FaultHook>,
+    write: impl FnOnce(&Path, &dyn Fn(SavePoint) -> Result<()>) -> Result<()>,
+) -> Result<PathBuf> {
     let fault = |p: SavePoint| fault.map_or(Ok(()), |f| f(step, p));
     let tmp = run_dir.join(format!("{TMP_PREFIX}{step}-{}", std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     }
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let model = tmp.join(MODEL_FILE);
-    write_safetensors(&model, d.model)?;
-    fault(SavePoint::WeightsWritten)?;
-    let opt = tmp.join(OPTIMIZER_FILE);
-    write_atomic_with(&opt, |p| d.optimizer.save(p))?;
-    let files = [
-        (crate::bundle::CONFIG_FILE, d.config_json.clone()),
-        (
-            crate::bundle::NORM_STATS_FILE,
-            serde_json::to_string_pretty(d.norm_stats).map_err(|e| Error::msg(e.to_string()))?
-                + "\n",
-        ),
-        (
-            STATE_FILE,
-            serde_json::to_string_pretty(d.state).map_err(|e| Error::msg(e.to_string()))? + "\n",
-        ),
-    ];
-    for (name, text) in files {
-        let p = tmp.join(name);
-        std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
-        sync_file(&p)?;
-    }
+    write(&tmp, &fault)?;
     sync_dir(&tmp);
     let dst = run_dir.join(step_dir_name(step));
     if dst.exists() {

@@ -3,7 +3,7 @@
 //! random-access rule (a dataset by weight, an episode, a start step) through a bounded
 //! episode cache.
 
-use super::config::TrainConfig;
+use super::config::{DataSection, TrainConfig};
 use super::seed::{self, mix};
 use super::split::{split_episodes, Holdout};
 use crate::data::loader::pick_weighted;
@@ -114,27 +114,37 @@ impl Datasets {
     /// Opens and splits the datasets; the statistics come from `saved` (a resumed checkpoint's
     /// `norm_stats.json`), else [`resolve_stats`].
     pub fn open(r: &TrainConfig, saved: Option<&Path>) -> Result<Self> {
-        let registry = Registry::load(r.data.registry.as_deref().map(Path::new))?;
-        let entries = r
-            .data
+        Self::open_section(&r.data, r.seed, window_spec(r)?, saved)
+    }
+
+    /// [`Self::open`] from a data section, the run seed (it draws the held-out fraction) and
+    /// the window spec (also what `videovla train-vae` reads its clips through).
+    pub fn open_section(
+        data: &DataSection,
+        seed: u64,
+        spec: WindowSpec,
+        saved: Option<&Path>,
+    ) -> Result<Self> {
+        let registry = Registry::load(data.registry.as_deref().map(Path::new))?;
+        let entries = data
             .datasets
             .iter()
             .map(|d| (d, false))
-            .chain(r.data.holdout.datasets.iter().map(|d| (d, true)));
+            .chain(data.holdout.datasets.iter().map(|d| (d, true)));
         let mut sets = Vec::new();
         for (i, (d, val_only)) in entries.enumerate() {
-            let dir = PathBuf::from(d.path.as_deref().unwrap_or(&r.data.root));
+            let dir = PathBuf::from(d.path.as_deref().unwrap_or(&data.root));
             let ds = open_dataset(&dir, &d.name, &registry, ReadOptions::default())?;
             let n = ds.num_episodes();
             if n == 0 {
                 return Err(Error::msg(format!("dataset `{}` has no episodes", d.name)));
             }
-            let holdout = match r.data.holdout.episodes.get(&ds.name) {
+            let holdout = match data.holdout.episodes.get(&ds.name) {
                 _ if val_only => Holdout::All,
                 Some(list) => Holdout::Episodes(list),
                 None => Holdout::Fraction {
-                    fraction: r.data.holdout.fraction,
-                    seed: mix(&[r.seed, seed::SPLIT, i as u64]),
+                    fraction: data.holdout.fraction,
+                    seed: mix(&[seed, seed::SPLIT, i as u64]),
                 },
             };
             let s = split_episodes(&ds.name, n, holdout)?;
@@ -155,7 +165,7 @@ impl Datasets {
         }
         let stats = match saved {
             Some(p) => read_norm_stats(p)?,
-            None => resolve_stats(r, &sets)?,
+            None => resolve_stats(data, &sets)?,
         };
         if let Some(s) = sets.iter().find(|s| !stats.contains_key(&s.stats_key)) {
             return Err(Error::msg(format!(
@@ -166,8 +176,8 @@ impl Datasets {
         Ok(Self {
             sets,
             stats,
-            spec: window_spec(r)?,
-            cache: EpisodeCache::new(r.data.episode_cache),
+            spec,
+            cache: EpisodeCache::new(data.episode_cache),
         })
     }
 
@@ -198,9 +208,26 @@ impl Datasets {
             .collect();
         let d = pick_weighted(&w, r.uniform())
             .ok_or_else(|| Error::msg("no episodes to draw windows from"))?;
-        let set = &self.sets[d];
-        let pool = set.pool(held);
+        let pool = self.sets[d].pool(held);
         let e = pool[r.range(0, pool.len())];
+        let mut w = self.episode_windows(d, e, |n| vec![r.range(0, n)])?;
+        w.pop().ok_or_else(|| {
+            Error::msg(format!(
+                "{} episode {e}: no window drawn",
+                self.sets[d].ds.name
+            ))
+        })
+    }
+
+    /// The windows of episode `e` of dataset `d` (index into `sets`) starting at the steps
+    /// `starts(n)` picks, `n` being the episode's step count (>= 1).
+    pub fn episode_windows(
+        &mut self,
+        d: usize,
+        e: usize,
+        starts: impl FnOnce(usize) -> Vec<usize>,
+    ) -> Result<Vec<Window>> {
+        let set = &self.sets[d];
         let ep = self.cache.get((d, e), || set.ds.episode(e))?;
         let (raw, std) = (&ep.0, &ep.1);
         let n = std.actions.len();
@@ -210,10 +237,9 @@ impl Datasets {
                 set.ds.name
             )));
         }
-        let t = r.range(0, n);
         let st = self.stats.get(&set.stats_key).map(|x| &x.action);
         let s = &set.ds;
-        let mut w = make_windows(
+        make_windows(
             &s.name,
             e,
             raw,
@@ -222,18 +248,16 @@ impl Datasets {
             &s.config.instruction_key,
             &self.spec,
             st,
-            &[t],
-        )?;
-        w.pop()
-            .ok_or_else(|| Error::msg(format!("{} episode {e}: no window at {t}", s.name)))
+            &starts(n),
+        )
     }
 }
 
 /// The statistics of a fresh run: read from `data.norm_stats` when that file exists, else
 /// computed once over each dataset's training episodes (no frames are decoded) and, when
 /// `data.norm_stats` names a file, written there for the next run.
-pub fn resolve_stats(r: &TrainConfig, sets: &[DataSet]) -> Result<NormStats> {
-    let file = r.data.norm_stats.as_deref().map(Path::new);
+pub fn resolve_stats(data: &DataSection, sets: &[DataSet]) -> Result<NormStats> {
+    let file = data.norm_stats.as_deref().map(Path::new);
     let given = match file {
         Some(p) if p.is_file() => Some(read_norm_stats(p)?),
         _ => None,
@@ -252,7 +276,7 @@ pub fn resolve_stats(r: &TrainConfig, sets: &[DataSet]) -> Result<NormStats> {
             None => dataset_stats(
                 &set.ds,
                 set.train.iter().copied(),
-                r.data.window.action_order,
+                data.window.action_order,
                 ProprioPolicy::Skip,
                 false,
                 &|| {},

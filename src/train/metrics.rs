@@ -49,7 +49,7 @@ impl Raw {
 }
 
 /// f64 fields that may be non-finite.
-mod lossless {
+pub(crate) mod lossless {
     use super::*;
 
     pub fn serialize<S: Serializer>(x: &f64, s: S) -> std::result::Result<S::Ok, S::Error> {

@@ -5,7 +5,8 @@
 //! (`step`, shared with `videovla bench train`), validation (`eval`), trainable/frozen
 //! parameters (`params`), AdamW + clipping + accumulation (`optim`), the LR schedule (`lr`),
 //! atomic checkpoints (`checkpoint`), `metrics.jsonl` (`metrics`) with its TensorBoard twin
-//! (`tensorboard`) and `loss.png` (`plot`).
+//! (`tensorboard`) and `loss.png` (`plot`). `vae` trains the VAE (`videovla train-vae`) from the
+//! same parts.
 
 pub mod batch;
 pub mod checkpoint;
@@ -28,6 +29,7 @@ pub mod step;
 pub mod tensorboard;
 pub mod text;
 pub mod trainer;
+pub mod vae;
 
 pub use config::TrainConfig;
 pub use trainer::{train, TrainOptions, TrainSummary};

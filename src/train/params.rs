@@ -27,7 +27,7 @@ fn seeded_normal(seed: u64, name: &str, n: usize) -> Vec<f32> {
 }
 
 /// FNV-1a of the name: a stable per-parameter stream.
-fn name_hash(name: &str) -> u64 {
+pub(crate) fn name_hash(name: &str) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in name.bytes() {
         h ^= u64::from(b);

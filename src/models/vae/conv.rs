@@ -3,7 +3,8 @@
 //! GEMM `[C_out, K] x [K, pixels]` straight into the output, bias pre-filled; bands of all frames
 //! are spread over the worker threads. candle 0.11's CPU conv2d builds its im2col one element at
 //! a time and spent ~70% of a decode there (perf), hence this kernel. Other devices/dtypes use
-//! candle's conv2d. Inference only: the result is not tracked for backprop.
+//! candle's conv2d. Inference only: the result is not tracked for backprop, so `layers.rs` calls
+//! these kernels only when no input or weight tracks gradients.
 
 use candle_core::{DType, Device, Storage, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -208,7 +209,7 @@ impl CpuFrameConv {
     /// Rows `(k_t, c, k_h, k_w)` x pixels of output rows `y0..y1`; `srcs` are the `k_t` input
     /// frames `[C, H, W]` of the output frame.
     #[allow(clippy::too_many_arguments)]
-    fn im2col(
+    pub(crate) fn im2col(
         &self,
         srcs: &[&[f32]],
         h: usize,
@@ -254,6 +255,50 @@ impl CpuFrameConv {
                                     } else {
                                         0.0
                                     };
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl CpuFrameConv {
+    /// The adjoint of [`Self::im2col`] over all `ho` output rows: adds each column entry back
+    /// onto the input pixel it was copied from; `dst` holds the `k_t` input frames `[C, H, W]`
+    /// of the output frame (the backward of the conv w.r.t. its input).
+    pub(crate) fn col2im(
+        &self,
+        col: &[f32],
+        h: usize,
+        w: usize,
+        wo: usize,
+        ho: usize,
+        dst: &mut [f32],
+    ) {
+        let p = ho * wo;
+        let (s, pad) = (self.stride, self.pad as isize);
+        let frame_in = self.c * h * w;
+        let mut r = 0;
+        for ti in 0..self.kt {
+            for ci in 0..self.c {
+                let plane = &mut dst[ti * frame_in + ci * h * w..][..h * w];
+                for ky in 0..self.kh {
+                    for kx in 0..self.kw {
+                        let src = &col[r * p..(r + 1) * p];
+                        r += 1;
+                        for (oy, srow) in src.chunks_exact(wo).enumerate() {
+                            let iy = (oy * s) as isize + ky as isize - pad;
+                            if iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            let row = &mut plane[iy as usize * w..][..w];
+                            for (ox, &g) in srow.iter().enumerate() {
+                                let ix = (ox * s) as isize + kx as isize - pad;
+                                if ix >= 0 && ix < w as isize {
+                                    row[ix as usize] += g;
                                 }
                             }
                         }

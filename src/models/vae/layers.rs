@@ -4,8 +4,15 @@
 //! Activations inside the VAE are kept frame-major, `[B, T, C, H, W]`, so every per-frame 2D
 //! convolution runs on a `[B·T, C, H, W]` view without a permute; the public API converts from
 //! and to PyTorch's `[B, C, T, H, W]` once per call.
+//!
+//! Training: the fused CPU kernels of `conv.rs` have no backward, so every layer takes them only
+//! when neither its input nor its weights track gradients ([`untracked`]); otherwise candle's
+//! differentiable ops run (as `transformer/activation.rs` gates its kernels). Derived weights
+//! (temporal taps, the fused `conv_y | conv_b`) are built from the weights at construction, so a
+//! model is rebuilt from its variables after each optimiser update.
 
 use super::conv::{group_norm_act, upsample2x_frames, CpuFrameConv};
+use super::conv_train::frame_conv_train;
 use candle_core::{DType, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -63,8 +70,60 @@ fn unframes(y: &Tensor, b: usize, t: usize) -> candle_core::Result<Tensor> {
     y.reshape((b, t, c, h, w))
 }
 
+/// Whether the fused forward-only CPU kernels may run: no tensor involved tracks gradients
+/// (a tracked input or weight reaching them would silently cut the autograd graph).
+pub fn untracked(ts: &[&Tensor]) -> bool {
+    ts.iter().all(|t| !t.track_op())
+}
+
 fn add_bias4(y: &Tensor, bias: &Tensor) -> candle_core::Result<Tensor> {
     y.broadcast_add(&bias.reshape((1, bias.elem_count(), 1, 1))?)
+}
+
+/// `conv(x) + bias` through the differentiable CPU conv of `conv_train.rs` (tracked CPU f32
+/// tensors; candle's CPU conv2d backward is far slower); `None` elsewhere.
+fn train_conv(
+    x: &Tensor,
+    w5: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    pad: usize,
+) -> candle_core::Result<Option<Tensor>> {
+    if !(CpuFrameConv::accepts(x) && CpuFrameConv::accepts(w5)) {
+        return Ok(None);
+    }
+    let y = frame_conv_train(x, w5, stride, pad)?;
+    Ok(Some(y.broadcast_add(&bias.reshape((
+        1,
+        1,
+        bias.elem_count(),
+        1,
+        1,
+    ))?)?))
+}
+
+fn untracked1(t: &Tensor) -> bool {
+    !t.track_op()
+}
+
+/// An input the fused kernels may take: f32 on the CPU, tracking no gradient.
+fn fast_input(x: &Tensor) -> bool {
+    CpuFrameConv::accepts(x) && !x.track_op()
+}
+
+/// The fused CPU conv for weights that track no gradient (trainable weights keep candle's
+/// differentiable conv2d; the kernel also copies the weights, which an update would not reach).
+fn fast_conv(
+    w: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    pad: usize,
+) -> candle_core::Result<Option<CpuFrameConv>> {
+    if untracked(&[w, bias]) {
+        CpuFrameConv::new(w, bias, stride, pad)
+    } else {
+        Ok(None)
+    }
 }
 
 /// A per-frame 2D convolution (`nn.Conv2d` applied to `[B·T, C, H, W]`).
@@ -88,7 +147,7 @@ impl FrameConv2d {
     ) -> candle_core::Result<Self> {
         let weight = vb.get((cout, cin, k, k), "weight")?;
         let bias = vb.get(cout, "bias")?;
-        let fast = CpuFrameConv::new(&weight.unsqueeze(2)?, &bias, stride, padding)?;
+        let fast = fast_conv(&weight.unsqueeze(2)?, &bias, stride, padding)?;
         Ok(Self {
             weight,
             bias,
@@ -100,8 +159,12 @@ impl FrameConv2d {
 
     /// `[B, T, C, H, W]` -> `[B, T, C', H', W']`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if let Some(f) = self.fast.as_ref().filter(|_| CpuFrameConv::accepts(x)) {
+        if let Some(f) = self.fast.as_ref().filter(|_| fast_input(x)) {
             return f.forward(x);
+        }
+        let w5 = self.weight.unsqueeze(2)?;
+        if let Some(y) = train_conv(x, &w5, &self.bias, self.stride, self.padding)? {
+            return Ok(y);
         }
         let (xs, b, t) = frames(x)?;
         let y = xs.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
@@ -125,7 +188,7 @@ impl PointConv {
     }
 
     fn from_parts(weight: Tensor, bias: Tensor) -> candle_core::Result<Self> {
-        let fast = CpuFrameConv::new(&weight.unsqueeze(2)?, &bias, 1, 0)?;
+        let fast = fast_conv(&weight.unsqueeze(2)?, &bias, 1, 0)?;
         Ok(Self { weight, bias, fast })
     }
 
@@ -138,8 +201,11 @@ impl PointConv {
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        if let Some(f) = self.fast.as_ref().filter(|_| CpuFrameConv::accepts(x)) {
+        if let Some(f) = self.fast.as_ref().filter(|_| fast_input(x)) {
             return f.forward(x);
+        }
+        if let Some(y) = train_conv(x, &self.weight.unsqueeze(2)?, &self.bias, 1, 0)? {
+            return Ok(y);
         }
         let (xs, b, t) = frames(x)?;
         let y = xs.conv2d(&self.weight, 0, 1, 1, 1)?;
@@ -153,6 +219,8 @@ impl PointConv {
 /// views (the fastest of the strategies measured in `reference/candle.md` §2.1).
 #[derive(Debug, Clone)]
 pub struct CausalConv3d {
+    /// `[C', C, k_t, k_h, k_w]`.
+    weight: Tensor,
     /// `weight[:, :, kt]` for each temporal tap, `[C', C, k_h, k_w]`.
     taps: Vec<Tensor>,
     bias: Tensor,
@@ -179,8 +247,9 @@ impl CausalConv3d {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let slot = (k > 1).then(|| alloc.alloc(prefix));
         let bias = vb.get(cout, "bias")?;
-        let fast = CpuFrameConv::new(&w, &bias, 1, (k - 1) / 2)?;
+        let fast = fast_conv(&w, &bias, 1, (k - 1) / 2)?;
         Ok(Self {
+            weight: w,
             taps,
             bias,
             kt: k,
@@ -230,7 +299,7 @@ impl CausalConv3d {
     /// The conv over the frames of `parts` concatenated along time (no time padding).
     fn conv(&self, parts: &[&Tensor], residual: Option<&Tensor>) -> candle_core::Result<Tensor> {
         if let Some(f) = &self.fast {
-            if parts.iter().all(|p| CpuFrameConv::accepts(p)) {
+            if parts.iter().all(|p| fast_input(p)) && residual.is_none_or(untracked1) {
                 return f.forward_parts(parts, residual);
             }
         }
@@ -239,6 +308,12 @@ impl CausalConv3d {
         } else {
             Tensor::cat(parts, 1)?
         };
+        if let Some(y) = train_conv(&padded, &self.weight, &self.bias, 1, self.pad_hw)? {
+            return match residual {
+                Some(r) => y + r,
+                None => Ok(y),
+            };
+        }
         let (b, tp, c, h, w) = padded.dims5()?;
         let t_out = tp + 1 - self.kt;
         let mut acc: Option<Tensor> = None;
@@ -280,7 +355,7 @@ impl GroupNorm3d {
     ) -> candle_core::Result<Self> {
         let weight = vb.get(channels, "weight")?.to_dtype(DType::F32)?;
         let bias = vb.get(channels, "bias")?.to_dtype(DType::F32)?;
-        let host = if weight.device().is_cpu() {
+        let host = if weight.device().is_cpu() && untracked(&[&weight, &bias]) {
             Some((weight.to_vec1::<f32>()?, bias.to_vec1::<f32>()?))
         } else {
             None
@@ -319,7 +394,7 @@ impl GroupNorm3d {
         silu: bool,
     ) -> candle_core::Result<Tensor> {
         if let Some((g, b)) = &self.host {
-            if CpuFrameConv::accepts(x) && yb.is_none_or(CpuFrameConv::accepts) {
+            if fast_input(x) && yb.is_none_or(fast_input) {
                 return group_norm_act(x, g, b, self.groups, self.eps, yb, silu);
             }
         }
@@ -419,7 +494,8 @@ impl ZqMemo {
 #[derive(Debug, Clone)]
 pub struct SpatialNorm3d {
     norm_layer: GroupNorm3d,
-    /// conv_y and conv_b fused along output channels.
+    /// conv_y and conv_b fused along output channels (built from their weights: the
+    /// concatenation is recorded by autograd, so training reaches both).
     conv_yb: PointConv,
 }
 
@@ -627,7 +703,7 @@ impl Upsample3d {
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (b, t, c, h, w) = x.dims5()?;
-        if CpuFrameConv::accepts(x) {
+        if fast_input(x) {
             return self
                 .conv
                 .forward(&upsample2x_frames(x, &self.time_indices(t))?);

@@ -15,6 +15,7 @@
 pub mod coders;
 pub mod config;
 pub mod conv;
+pub mod conv_train;
 pub mod distribution;
 pub mod latents;
 pub mod layers;
