@@ -343,7 +343,7 @@ impl VaeTrainConfig {
             ));
         }
         d.window_spec()?;
-        if ((d.frames - 1) / crate::data::window::VAE_TIME_STRIDE) % 2 == 1 {
+        if !((d.frames - 1) / crate::data::window::VAE_TIME_STRIDE).is_multiple_of(2) {
             return Err(Error::field(
                 "data.frames",
                 d.frames,
@@ -354,7 +354,7 @@ impl VaeTrainConfig {
         }
         if let Some(c) = &self.vae {
             let s = c.spatial_factor();
-            if d.height % s != 0 || d.width % s != 0 {
+            if !d.height.is_multiple_of(s) || !d.width.is_multiple_of(s) {
                 return Err(Error::field(
                     "data.height / data.width",
                     format!("{} / {}", d.height, d.width),
