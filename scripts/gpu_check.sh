@@ -9,7 +9,8 @@
 # Peak GPU memory per phase comes from nvidia-smi, sampled every 100 ms.
 #
 #   scripts/gpu_check.sh --dry-run        print the plan and what is missing, run nothing
-#   scripts/gpu_check.sh --pack FILE      build the CUDA binaries here (nvcc needed, no GPU)
+#   scripts/gpu_check.sh --pack FILE      build the CUDA binaries here (nvcc and the CUDA libraries,
+#                                         libcuda included, needed; no GPU)
 #                                         and pack them into FILE (.tar.xz) to carry over
 #   scripts/gpu_check.sh --bins DIR       run with binaries unpacked from such a FILE
 #   scripts/gpu_check.sh                  build with cargo where the GPU is, then run
@@ -27,7 +28,7 @@ while [ $# -gt 0 ]; do
     --bins) BINS="$2"; shift ;;
     --out) OUT="$2"; shift ;;
     --phases) PHASES="$2"; shift ;;
-    -h | --help) sed -n '2,19p' "$0"; exit 0 ;;
+    -h | --help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "gpu_check.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -52,7 +53,8 @@ gpu_check plan (features $FEATURES; results in $OUT):
              then 13 latents, the release's dpmpp2m-sde, 50 steps
   phase 3  videovla --device cuda --dtype bf16 bench train --config $BENCH_CFG --set model.sample_frames=13
              --set '$LORA'
-  phase 4  RANK=0 WORLD_SIZE=1 LOCAL_RANK=0 videovla --device cuda train --config tiny (2 steps, NCCL)
+  phase 4  RANK=0 WORLD_SIZE=1 LOCAL_RANK=0 videovla train --config demo --rendezvous FILE
+             (2 steps on the RLDS fixture through NCCL; cuda:LOCAL_RANK)
 EOF
 }
 
@@ -191,8 +193,12 @@ fi
 if want 4; then
     echo "phase 4: NCCL at world size 1"
     rm -rf "$OUT/nccl-run" "$OUT/nccl.id"
-    run_step nccl-world1 90 env RANK=0 WORLD_SIZE=1 LOCAL_RANK=0 "$VV" --device cuda train --config tiny \
-        --set max_steps=2 --set checkpoint.every=2 --run-dir "$OUT/nccl-run" --rendezvous "$OUT/nccl.id"
+    run_step nccl-world1 120 env RANK=0 WORLD_SIZE=1 LOCAL_RANK=0 "$VV" train --config demo \
+        --set data.root=tests/fixtures/rlds --set 'data.datasets=[{"name": "fractal20220817_data", "weight": 1.0}]' \
+        --set 'data.holdout.datasets=[]' --set data.holdout.fraction=0.5 --set max_steps=2 \
+        --set checkpoint.every=2 --set validation.every=0 --set validation.batches=1 \
+        --set validation.open_loop_windows=2 --set config.diffusion.num_inference_steps=2 --set batch_size=1 \
+        --run-dir "$OUT/nccl-run" --rendezvous "$OUT/nccl.id"
 fi
 
 python3 - "$RESULTS" "$GPU" "$OUT" <<'PY'

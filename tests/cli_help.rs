@@ -15,6 +15,7 @@ const USER: &[&str] = &[
     "convert",
     "serve",
     "train",
+    "train-vae",
     "merge-lora",
     "motion-similarity",
     "report",
@@ -91,7 +92,7 @@ fn developer_commands_are_listed_by_help_dev_and_answer_help() {
         );
     }
     let bench = run(&["bench", "--help"]);
-    for sub in ["vae", "data", "predict", "train", "video"] {
+    for sub in ["vae", "data", "predict", "train", "video", "make-bundle"] {
         assert!(listed_commands(&bench).iter().any(|l| l == sub), "{bench}");
     }
 }
