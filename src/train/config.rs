@@ -448,6 +448,55 @@ fn default_log_every() -> usize {
     10
 }
 
+/// The checks every training recipe (DiT and VAE) shares: AdamW settings, the LR schedule,
+/// counts that must be >= 1, and the clipping threshold.
+pub(crate) fn validate_loop(
+    o: &OptimizerSection,
+    schedule: &ScheduleSection,
+    counts: &[(&str, usize)],
+    clip_grad_norm: Option<f64>,
+) -> Result<()> {
+    if !(o.lr.is_finite() && o.lr > 0.0) {
+        return Err(Error::field("optimizer.lr", o.lr, "a finite number > 0"));
+    }
+    if !o.betas.iter().all(|b| (0.0..1.0).contains(b)) {
+        return Err(Error::field(
+            "optimizer.betas",
+            format!("{:?}", o.betas),
+            "each in [0, 1)",
+        ));
+    }
+    if o.eps.is_nan() || o.eps <= 0.0 || o.weight_decay.is_nan() || o.weight_decay < 0.0 {
+        return Err(Error::field(
+            "optimizer.eps / weight_decay",
+            format!("{} / {}", o.eps, o.weight_decay),
+            "eps > 0, weight_decay >= 0",
+        ));
+    }
+    if !(0.0..=1.0).contains(&schedule.min_lr_ratio) {
+        return Err(Error::field(
+            "schedule.min_lr_ratio",
+            schedule.min_lr_ratio,
+            "0..=1",
+        ));
+    }
+    for &(k, v) in counts {
+        if v == 0 {
+            return Err(Error::field(k, 0, ">= 1"));
+        }
+    }
+    if let Some(c) = clip_grad_norm {
+        if !(c.is_finite() && c > 0.0) {
+            return Err(Error::field(
+                "clip_grad_norm",
+                c,
+                "a finite number > 0 or null",
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl TrainConfig {
     /// A recipe name (`demo`, `oxe-pretrain`, `finetune`) or JSON file, with `--set` overrides.
     pub fn load(name_or_path: &str, overrides: &[String]) -> Result<Self> {
@@ -566,43 +615,19 @@ impl TrainConfig {
                 format!("0..{} (config.model.num_robot_ids)", m.num_robot_ids),
             ));
         }
-        let o = &self.optimizer;
-        if !(o.lr.is_finite() && o.lr > 0.0) {
-            return Err(Error::field("optimizer.lr", o.lr, "a finite number > 0"));
-        }
-        if !o.betas.iter().all(|b| (0.0..1.0).contains(b)) {
-            return Err(Error::field(
-                "optimizer.betas",
-                format!("{:?}", o.betas),
-                "each in [0, 1)",
-            ));
-        }
-        if o.eps.is_nan() || o.eps <= 0.0 || o.weight_decay.is_nan() || o.weight_decay < 0.0 {
-            return Err(Error::field(
-                "optimizer.eps / weight_decay",
-                format!("{} / {}", o.eps, o.weight_decay),
-                "eps > 0, weight_decay >= 0",
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.schedule.min_lr_ratio) {
-            return Err(Error::field(
-                "schedule.min_lr_ratio",
-                self.schedule.min_lr_ratio,
-                "0..=1",
-            ));
-        }
-        for (k, v) in [
-            ("batch_size", self.batch_size),
-            ("grad_accum", self.grad_accum),
-            ("max_steps", self.max_steps),
-            ("log_every", self.log_every),
-            ("checkpoint.every", self.checkpoint.every),
-            ("max_consecutive_nonfinite", self.max_consecutive_nonfinite),
-        ] {
-            if v == 0 {
-                return Err(Error::field(k, 0, ">= 1"));
-            }
-        }
+        validate_loop(
+            &self.optimizer,
+            &self.schedule,
+            &[
+                ("batch_size", self.batch_size),
+                ("grad_accum", self.grad_accum),
+                ("max_steps", self.max_steps),
+                ("log_every", self.log_every),
+                ("checkpoint.every", self.checkpoint.every),
+                ("max_consecutive_nonfinite", self.max_consecutive_nonfinite),
+            ],
+            self.clip_grad_norm,
+        )?;
         self.data.augment.validate().map_err(|e| match e {
             Error::ConfigField {
                 field,
@@ -615,15 +640,6 @@ impl TrainConfig {
             },
             e => e,
         })?;
-        if let Some(c) = self.clip_grad_norm {
-            if !(c.is_finite() && c > 0.0) {
-                return Err(Error::field(
-                    "clip_grad_norm",
-                    c,
-                    "a finite number > 0 or null",
-                ));
-            }
-        }
         if self.init.from != InitFrom::Scratch && self.init.path.is_none() {
             return Err(Error::field(
                 "init.path",

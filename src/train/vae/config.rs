@@ -9,8 +9,8 @@ use crate::data::augment::AugmentConfig;
 use crate::data::window::WindowSpec;
 use crate::models::vae::VaeConfig;
 use crate::train::config::{
-    CheckpointSection, DataSection, DatasetEntry, HoldoutSection, OptimizerSection, Posterior,
-    ScheduleSection, WindowSection,
+    validate_loop, CheckpointSection, DataSection, DatasetEntry, HoldoutSection, OptimizerSection,
+    Posterior, ScheduleSection, WindowSection,
 };
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -362,52 +362,19 @@ impl VaeTrainConfig {
                 ));
             }
         }
-        let o = &self.optimizer;
-        if !(o.lr.is_finite() && o.lr > 0.0) {
-            return Err(Error::field("optimizer.lr", o.lr, "a finite number > 0"));
-        }
-        if !o.betas.iter().all(|b| (0.0..1.0).contains(b)) {
-            return Err(Error::field(
-                "optimizer.betas",
-                format!("{:?}", o.betas),
-                "each in [0, 1)",
-            ));
-        }
-        if o.eps.is_nan() || o.eps <= 0.0 || o.weight_decay.is_nan() || o.weight_decay < 0.0 {
-            return Err(Error::field(
-                "optimizer.eps / weight_decay",
-                format!("{} / {}", o.eps, o.weight_decay),
-                "eps > 0, weight_decay >= 0",
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.schedule.min_lr_ratio) {
-            return Err(Error::field(
-                "schedule.min_lr_ratio",
-                self.schedule.min_lr_ratio,
-                "0..=1",
-            ));
-        }
-        for (k, v) in [
-            ("batch_size", self.batch_size),
-            ("grad_accum", self.grad_accum),
-            ("max_steps", self.max_steps),
-            ("log_every", self.log_every),
-            ("checkpoint.every", self.checkpoint.every),
-            ("max_consecutive_nonfinite", self.max_consecutive_nonfinite),
-        ] {
-            if v == 0 {
-                return Err(Error::field(k, 0, ">= 1"));
-            }
-        }
-        if let Some(c) = self.clip_grad_norm {
-            if !(c.is_finite() && c > 0.0) {
-                return Err(Error::field(
-                    "clip_grad_norm",
-                    c,
-                    "a finite number > 0 or null",
-                ));
-            }
-        }
+        validate_loop(
+            &self.optimizer,
+            &self.schedule,
+            &[
+                ("batch_size", self.batch_size),
+                ("grad_accum", self.grad_accum),
+                ("max_steps", self.max_steps),
+                ("log_every", self.log_every),
+                ("checkpoint.every", self.checkpoint.every),
+                ("max_consecutive_nonfinite", self.max_consecutive_nonfinite),
+            ],
+            self.clip_grad_norm,
+        )?;
         d.augment.validate().map_err(|e| match e {
             Error::ConfigField {
                 field,
