@@ -497,23 +497,59 @@ pub(crate) fn validate_loop(
     Ok(())
 }
 
+/// The text of the built-in recipe `name_or_path` (from `builtin`), or of that file, and where
+/// it came from; `kind` names the recipe family in the error.
+pub(crate) fn recipe_source(
+    name_or_path: &str,
+    builtin: &[(&str, &str)],
+    kind: &str,
+) -> Result<(String, String)> {
+    if let Some((n, t)) = builtin.iter().find(|(n, _)| *n == name_or_path) {
+        return Ok((t.to_string(), format!("recipe `{n}`")));
+    }
+    let p = Path::new(name_or_path);
+    if !p.is_file() {
+        let names: Vec<_> = builtin.iter().map(|(n, _)| *n).collect();
+        return Err(Error::msg(format!(
+            "{kind} `{name_or_path}` is neither a file nor a built-in recipe ({})",
+            names.join(", ")
+        )));
+    }
+    Ok((crate::error::read_to_string(p)?, p.display().to_string()))
+}
+
+/// A parsed recipe document with `overrides` (`a.b=json`) applied, as `T`. With overrides the
+/// document first round-trips through `T`, so fields left to their defaults can be set too.
+pub(crate) fn with_overrides<T: Serialize + serde::de::DeserializeOwned>(
+    mut doc: serde_json::Value,
+    origin: &str,
+    overrides: &[String],
+) -> Result<T> {
+    let bad = |m: String| Error::Config {
+        origin: origin.to_string(),
+        message: m,
+    };
+    if !overrides.is_empty() {
+        let full: T = serde_json::from_value(doc).map_err(|e| bad(e.to_string()))?;
+        doc = serde_json::to_value(&full).map_err(|e| bad(e.to_string()))?;
+    }
+    for o in overrides {
+        crate::config::set_path(&mut doc, o)?;
+    }
+    serde_json::from_value(doc).map_err(|e| Error::Config {
+        origin: if overrides.is_empty() {
+            origin.to_string()
+        } else {
+            format!("{origin} after --set {}", overrides.join(" "))
+        },
+        message: e.to_string(),
+    })
+}
+
 impl TrainConfig {
     /// A recipe name (`demo`, `oxe-pretrain`, `finetune`) or JSON file, with `--set` overrides.
     pub fn load(name_or_path: &str, overrides: &[String]) -> Result<Self> {
-        let (text, origin) = match RECIPES.iter().find(|(n, _)| *n == name_or_path) {
-            Some((n, t)) => (t.to_string(), format!("recipe `{n}`")),
-            None => {
-                let p = Path::new(name_or_path);
-                if !p.is_file() {
-                    let names: Vec<_> = RECIPES.iter().map(|(n, _)| *n).collect();
-                    return Err(Error::msg(format!(
-                        "recipe `{name_or_path}` is neither a file nor a built-in recipe ({})",
-                        names.join(", ")
-                    )));
-                }
-                (crate::error::read_to_string(p)?, p.display().to_string())
-            }
-        };
+        let (text, origin) = recipe_source(name_or_path, RECIPES, "recipe")?;
         Self::from_json_str(&text, &origin, overrides)
     }
 
@@ -530,22 +566,7 @@ impl TrainConfig {
             let c = Config::load(name, &[])?;
             doc["config"] = serde_json::to_value(&c).map_err(|e| bad(e.to_string()))?;
         }
-        if !overrides.is_empty() {
-            // Round-trip through the struct so fields left to their defaults can be set too.
-            let full: Self = serde_json::from_value(doc).map_err(|e| bad(e.to_string()))?;
-            doc = serde_json::to_value(&full).map_err(|e| bad(e.to_string()))?;
-        }
-        for o in overrides {
-            crate::config::set_path(&mut doc, o)?;
-        }
-        let cfg: Self = serde_json::from_value(doc).map_err(|e| Error::Config {
-            origin: if overrides.is_empty() {
-                origin.to_string()
-            } else {
-                format!("{origin} after --set {}", overrides.join(" "))
-            },
-            message: e.to_string(),
-        })?;
+        let cfg: Self = with_overrides(doc, origin, overrides)?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -7,6 +7,7 @@
 use super::step::StepStats;
 use super::tensorboard::{EventWriter, TB_DIR};
 use crate::{Error, Result};
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -289,23 +290,29 @@ impl MetricsLog {
 
 /// Parses a `metrics.jsonl`.
 pub fn read_metrics(path: &Path) -> Result<(Vec<TrainRecord>, Vec<ValRecord>)> {
-    let mut t = Vec::new();
-    let mut v = Vec::new();
+    read_records(path, "train", "val")
+}
+
+/// The records of two kinds (`"kind"` of each line) of a `metrics.jsonl`, in file order; other
+/// kinds are skipped and a missing file holds none.
+pub fn read_records<T: DeserializeOwned, V: DeserializeOwned>(
+    path: &Path,
+    train_kind: &str,
+    val_kind: &str,
+) -> Result<(Vec<T>, Vec<V>)> {
+    let (mut t, mut v) = (Vec::new(), Vec::new());
     if !path.is_file() {
         return Ok((t, v));
     }
+    let bad =
+        |i: usize, e: serde_json::Error| Error::msg(format!("{}:{}: {e}", path.display(), i + 1));
     for (i, l) in crate::error::read_to_string(path)?.lines().enumerate() {
-        let val: serde_json::Value = serde_json::from_str(l)
-            .map_err(|e| Error::msg(format!("{}:{}: {e}", path.display(), i + 1)))?;
+        let val: serde_json::Value = serde_json::from_str(l).map_err(|e| bad(i, e))?;
         match val.get("kind").and_then(|k| k.as_str()) {
-            Some("train") => t.push(
-                serde_json::from_value(val)
-                    .map_err(|e| Error::msg(format!("{}:{}: {e}", path.display(), i + 1)))?,
-            ),
-            Some("val") => v.push(
-                serde_json::from_value(val)
-                    .map_err(|e| Error::msg(format!("{}:{}: {e}", path.display(), i + 1)))?,
-            ),
+            Some(k) if k == train_kind => {
+                t.push(serde_json::from_value(val).map_err(|e| bad(i, e))?)
+            }
+            Some(k) if k == val_kind => v.push(serde_json::from_value(val).map_err(|e| bad(i, e))?),
             _ => {}
         }
     }

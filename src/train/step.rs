@@ -174,6 +174,42 @@ fn run(
     }))
 }
 
+/// A run's non-finite bookkeeping for one step's outcome: resets or counts the consecutive and
+/// skipped non-finite steps, warns (above `bar`) on a skipped update, and stops training after
+/// `max` in a row (`kept()`: what is left on disk, named in the error). Returns the applied stats.
+pub fn tally(
+    outcome: StepOutcome,
+    step: usize,
+    consecutive: &mut usize,
+    skipped: &mut usize,
+    max: usize,
+    bar: &indicatif::ProgressBar,
+    kept: impl FnOnce() -> Option<String>,
+) -> Result<Option<StepStats>> {
+    match outcome {
+        StepOutcome::Applied(st) => {
+            *consecutive = 0;
+            Ok(Some(st))
+        }
+        StepOutcome::NonFinite { what } => {
+            *consecutive += 1;
+            *skipped += 1;
+            let n = *consecutive;
+            bar.suspend(|| {
+                tracing::warn!("step {step}: non-finite {what}, update skipped ({n} in a row)")
+            });
+            if n < max {
+                return Ok(None);
+            }
+            let kept = kept().map_or(String::new(), |k| format!(" ({k})"));
+            Err(Error::msg(format!(
+                "step {step}: non-finite {what}; {n} consecutive non-finite steps \
+                 (max_consecutive_nonfinite), training stopped{kept}"
+            )))
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

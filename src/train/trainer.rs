@@ -35,7 +35,7 @@ use super::plot::write_run_plot;
 use super::seed::{self, mix};
 use super::setup::{self, Components};
 use super::source::{OnTheFly, WindowSource};
-use super::step::{self, StepOptions, StepOutcome};
+use super::step::{self, StepOptions};
 use super::text::TextEmbeddings;
 use crate::bundle::NORM_STATS_FILE;
 use crate::diffusion::TimestepSampling;
@@ -343,34 +343,26 @@ pub fn train_on(
         drop(dit);
         state.step += 1;
         let s = state.step;
-        match outcome {
-            StepOutcome::Applied(st) => {
-                state.consecutive_nonfinite = 0;
-                state.interval.add(&st);
-                last_loss = Some(st.loss);
-            }
-            StepOutcome::NonFinite { what } => {
-                state.consecutive_nonfinite += 1;
-                state.skipped_nonfinite += 1;
-                bar.suspend(|| {
-                    tracing::warn!(
-                        "step {s}: non-finite {what}, update skipped ({} in a row)",
-                        state.consecutive_nonfinite
-                    )
-                });
-                if state.consecutive_nonfinite >= r.max_consecutive_nonfinite {
-                    let kept = last_ckpt
+        let applied = step::tally(
+            outcome,
+            s,
+            &mut state.consecutive_nonfinite,
+            &mut state.skipped_nonfinite,
+            r.max_consecutive_nonfinite,
+            &bar,
+            || {
+                Some(
+                    last_ckpt
                         .as_ref()
                         .map_or("no checkpoint was written".into(), |p| {
                             format!("the latest checkpoint is {}", p.display())
-                        });
-                    return Err(Error::msg(format!(
-                        "step {s}: non-finite {what}; {} consecutive non-finite steps \
-                         (max_consecutive_nonfinite), training stopped ({kept})",
-                        state.consecutive_nonfinite
-                    )));
-                }
-            }
+                        }),
+                )
+            },
+        )?;
+        if let Some(st) = applied {
+            state.interval.add(&st);
+            last_loss = Some(st.loss);
         }
         interval_samples += job_batch;
         bar.inc(1);

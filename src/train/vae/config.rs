@@ -4,13 +4,12 @@
 //! optimiser, schedule, checkpoint and validation sections shared with `videovla train`.
 //! Unknown keys are errors; `--set a.b=v` overrides any field.
 
-use crate::config::set_path;
 use crate::data::augment::AugmentConfig;
 use crate::data::window::WindowSpec;
 use crate::models::vae::VaeConfig;
 use crate::train::config::{
-    validate_loop, CheckpointSection, DataSection, DatasetEntry, HoldoutSection, OptimizerSection,
-    Posterior, ScheduleSection, WindowSection,
+    recipe_source, validate_loop, with_overrides, CheckpointSection, DataSection, DatasetEntry,
+    HoldoutSection, OptimizerSection, Posterior, ScheduleSection, WindowSection,
 };
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -225,47 +224,17 @@ pub struct VaeTrainConfig {
 impl VaeTrainConfig {
     /// A built-in recipe name (`demo-vae`) or a JSON file, with `--set` overrides.
     pub fn load(name_or_path: &str, overrides: &[String]) -> Result<Self> {
-        let (text, origin) = match VAE_RECIPES.iter().find(|(n, _)| *n == name_or_path) {
-            Some((n, t)) => (t.to_string(), format!("recipe `{n}`")),
-            None => {
-                let p = Path::new(name_or_path);
-                if !p.is_file() {
-                    let names: Vec<_> = VAE_RECIPES.iter().map(|(n, _)| *n).collect();
-                    return Err(Error::msg(format!(
-                        "VAE recipe `{name_or_path}` is neither a file nor a built-in recipe ({})",
-                        names.join(", ")
-                    )));
-                }
-                (crate::error::read_to_string(p)?, p.display().to_string())
-            }
-        };
+        let (text, origin) = recipe_source(name_or_path, VAE_RECIPES, "VAE recipe")?;
         Self::from_json_str(&text, &origin, overrides)
     }
 
     /// Parses a recipe, then applies `overrides` (`a.b=json`) to it.
     pub fn from_json_str(text: &str, origin: &str, overrides: &[String]) -> Result<Self> {
-        let bad = |m: String| Error::Config {
+        let doc: serde_json::Value = serde_json::from_str(text).map_err(|e| Error::Config {
             origin: origin.to_string(),
-            message: m,
-        };
-        let mut doc: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
-        if !overrides.is_empty() {
-            // Round-trip through the struct so fields left to their defaults can be set too.
-            let full: Self = serde_json::from_value(doc).map_err(|e| bad(e.to_string()))?;
-            doc = serde_json::to_value(&full).map_err(|e| bad(e.to_string()))?;
-        }
-        for o in overrides {
-            set_path(&mut doc, o)?;
-        }
-        let cfg: Self = serde_json::from_value(doc).map_err(|e| Error::Config {
-            origin: if overrides.is_empty() {
-                origin.to_string()
-            } else {
-                format!("{origin} after --set {}", overrides.join(" "))
-            },
             message: e.to_string(),
         })?;
+        let cfg: Self = with_overrides(doc, origin, overrides)?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -2,9 +2,9 @@
 //! `loss.png` (train / held-out losses) and `psnr.png` (held-out reconstruction PSNR).
 
 use super::eval::VaeValRecord;
-use crate::train::metrics::{lossless, TrainRecord};
+use crate::train::metrics::{lossless, read_records, TrainRecord};
 use crate::video::chart::{self, Series, COLORS};
-use crate::{Error, Result};
+use crate::Result;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -51,21 +51,7 @@ impl VaeTrainRecord {
 
 /// The VAE records of a `metrics.jsonl`.
 pub fn read_vae_metrics(path: &Path) -> Result<(Vec<VaeTrainRecord>, Vec<VaeValRecord>)> {
-    let (mut t, mut v) = (Vec::new(), Vec::new());
-    if !path.is_file() {
-        return Ok((t, v));
-    }
-    let bad =
-        |i: usize, e: serde_json::Error| Error::msg(format!("{}:{}: {e}", path.display(), i + 1));
-    for (i, l) in crate::error::read_to_string(path)?.lines().enumerate() {
-        let val: serde_json::Value = serde_json::from_str(l).map_err(|e| bad(i, e))?;
-        match val.get("kind").and_then(|k| k.as_str()) {
-            Some("vae_train") => t.push(serde_json::from_value(val).map_err(|e| bad(i, e))?),
-            Some("vae_val") => v.push(serde_json::from_value(val).map_err(|e| bad(i, e))?),
-            _ => {}
-        }
-    }
-    Ok((t, v))
+    read_records(path, "vae_train", "vae_val")
 }
 
 /// `RUN_DIR/loss.png` and `RUN_DIR/psnr.png` from the run's `metrics.jsonl`.

@@ -19,7 +19,7 @@ use crate::train::metrics::{Interval, MetricsLog};
 use crate::train::optim::{AdamW, AdamWParams};
 use crate::train::seed::{self, mix};
 use crate::train::source::OnTheFly;
-use crate::train::step::{self, MicroLoss, StepOptions, StepOutcome};
+use crate::train::step::{self, MicroLoss, StepOptions};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
@@ -251,29 +251,18 @@ pub fn train_vae(
         train_s += t_step.elapsed().as_secs_f64();
         state.step += 1;
         let s = state.step;
-        match outcome {
-            StepOutcome::Applied(st) => {
-                state.consecutive_nonfinite = 0;
-                state.interval.add(&st);
-                last_loss = Some(st.loss);
-            }
-            StepOutcome::NonFinite { what } => {
-                state.consecutive_nonfinite += 1;
-                state.skipped_nonfinite += 1;
-                bar.suspend(|| {
-                    tracing::warn!(
-                        "step {s}: non-finite {what}, update skipped ({} in a row)",
-                        state.consecutive_nonfinite
-                    )
-                });
-                if state.consecutive_nonfinite >= r.max_consecutive_nonfinite {
-                    return Err(Error::msg(format!(
-                        "step {s}: non-finite {what}; {} consecutive non-finite steps \
-                         (max_consecutive_nonfinite), training stopped",
-                        state.consecutive_nonfinite
-                    )));
-                }
-            }
+        let applied = step::tally(
+            outcome,
+            s,
+            &mut state.consecutive_nonfinite,
+            &mut state.skipped_nonfinite,
+            r.max_consecutive_nonfinite,
+            &bar,
+            || None,
+        )?;
+        if let Some(st) = applied {
+            state.interval.add(&st);
+            last_loss = Some(st.loss);
         }
         interval_samples += r.effective_batch();
         bar.inc(1);
