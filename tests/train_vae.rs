@@ -12,6 +12,7 @@ use videovla::train::vae::loss::vae_loss;
 use videovla::train::vae::params::{scratch_state, VaeParams};
 use videovla::train::vae::plot::read_vae_metrics;
 use videovla::train::vae::{train_vae, ReconLoss, TrainPart, VaeTrainConfig, VaeTrainOptions};
+use videovla::util::rng::Rng;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -25,8 +26,8 @@ fn tiny_vae() -> VaeConfig {
     .unwrap()
 }
 
-/// Directional derivatives of the loss along a random direction `v` of each named parameter
-/// (scaled to the parameter's RMS): autograd `<∇L, v>` of the f32 CPU model (fused kernels
+/// Directional derivatives of the loss along a seeded direction `v` of each named parameter
+/// (half random, half the gradient's; scaled to the parameter's RMS): autograd `<∇L, v>` of the f32 CPU model (fused kernels
 /// gated, the training conv op) against the central difference `(L(θ+εv) − L(θ−εv)) / 2ε` of
 /// the same weights run in f64 (candle's generic ops).
 ///
@@ -44,7 +45,13 @@ fn gradients_match_finite_differences() {
         VaeParams::new(&cfg, scratch_state(&cfg, 3).unwrap(), TrainPart::Full, &dev).unwrap();
     // 17 frames at 16x16: two encoder chunks (8 + 9 frames) and three decoder chunks, so the
     // causal conv caches carry gradients too.
-    let x = Tensor::rand(-1f32, 1., (1, 3, 17, 16, 16), &dev).unwrap();
+    let mut rng = Rng::new(17);
+    let mut draw = |dims: &[usize], f: &mut dyn FnMut(&mut Rng) -> f64| -> Tensor {
+        let n = dims.iter().product::<usize>();
+        let v: Vec<f32> = (0..n).map(|_| f(&mut rng) as f32).collect();
+        Tensor::from_vec(v, dims, &dev).unwrap()
+    };
+    let x = draw(&[1, 3, 17, 16, 16], &mut |r| 2.0 * r.uniform() - 1.0);
     let kl_weight = 1e-2;
     let x64 = x.to_dtype(DType::F64).unwrap();
     let loss = |p: &VaeParams| -> f64 {
@@ -95,7 +102,10 @@ fn gradients_match_finite_differences() {
                 .unwrap();
             f64::from(m).sqrt()
         };
-        let v = Tensor::randn(0f32, 1., var.dims(), &dev).unwrap();
+        // Half random, half along the gradient: a purely random direction can be nearly
+        // orthogonal to the gradient, leaving a derivative below the finite difference's noise.
+        let r = draw(var.dims(), &mut |r| r.normal());
+        let v = ((&r / rms(&r)).unwrap() + (g / rms(g)).unwrap()).unwrap();
         // Zero-initialised parameters (norm biases) move on the scale of 1e-2.
         let scale = rms(var.as_tensor()).max(1e-2) / rms(&v);
         let v = (v * scale).unwrap();
