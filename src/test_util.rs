@@ -17,6 +17,21 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 }
 
 /// ||a - b|| / ||b|| (L2 over all elements, sums in f32).
+/// A seeded standard-normal tensor `mean + std·N(0, 1)` (f32, CPU), reproducible run to run.
+pub fn seeded_randn(
+    seed: u64,
+    mean: f32,
+    std: f32,
+    shape: impl Into<candle_core::Shape>,
+) -> Tensor {
+    let shape = shape.into();
+    let mut rng = crate::util::rng::Rng::new(seed);
+    let v: Vec<f32> = (0..shape.elem_count())
+        .map(|_| mean + std * rng.normal() as f32)
+        .collect();
+    Tensor::from_vec(v, shape, &candle_core::Device::Cpu).unwrap()
+}
+
 pub fn rel_l2(a: &Tensor, b: &Tensor) -> f32 {
     let sq = |t: &Tensor| t.sqr()?.sum_all()?.to_scalar::<f32>();
     (|| Ok::<_, candle_core::Error>((sq(&(a - b)?)? / sq(b)?).sqrt()))().unwrap()

@@ -9,8 +9,9 @@
 //! vectorises it; AVX-512 / AVX2 copies are picked at run time. The sigmoid form has no
 //! `1 + tanh` cancellation, so it is at least as accurate as the reference for x < 0.
 //!
-//! The custom op has no backward: [`gelu_tanh`] uses it only on CPU tensors that track no
-//! gradient (inference); training and other devices keep candle's differentiable `gelu`.
+//! The op is differentiable: its backward is `d/dx [x·σ(2z)] = σ + 2x·σ(1 − σ)·z'` with the same
+//! `exp`, so training and inference run the same kernel on CPU; other devices keep candle's
+//! `gelu`.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -85,6 +86,57 @@ unsafe fn gelu_slice_avx512(src: &[f32], dst: &mut [f32]) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn gelu_slice_avx2(src: &[f32], dst: &mut [f32]) {
     gelu_slice_generic(src, dst)
+}
+
+/// The derivative of the tanh-GELU at `x`, times the incoming gradient `g`.
+#[inline(always)]
+fn gelu_grad_one(x: f32, g: f32) -> f32 {
+    let x2 = x * x;
+    let z = SQRT_2_OVER_PI * x * (1.0 + GELU_CUBIC * x2);
+    let dz = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_CUBIC * x2);
+    let a = -2.0 * z;
+    let e = exp_f32(a);
+    let sig = 1.0 / (1.0 + e);
+    // 1 − σ = e·σ without the cancellation; past the exp clamp σ underflows to 0.
+    let sig = if a > EXP_MAX { 0.0 } else { sig };
+    g * (sig + 2.0 * x * sig * (e * sig) * dz)
+}
+
+#[inline(always)]
+fn gelu_grad_slice_generic(x: &[f32], g: &mut [f32]) {
+    for (g, &x) in g.iter_mut().zip(x) {
+        *g = gelu_grad_one(x, *g);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gelu_grad_slice_avx512(x: &[f32], g: &mut [f32]) {
+    gelu_grad_slice_generic(x, g)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_grad_slice_avx2(x: &[f32], g: &mut [f32]) {
+    gelu_grad_slice_generic(x, g)
+}
+
+/// `g ← g · gelu'(x)` (same length), with the widest vector unit available.
+fn gelu_grad_slice(x: &[f32], g: &mut [f32]) {
+    debug_assert_eq!(x.len(), g.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked above).
+            return unsafe { gelu_grad_slice_avx512(x, g) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports AVX2 and FMA (checked above).
+            return unsafe { gelu_grad_slice_avx2(x, g) };
+        }
+    }
+    gelu_grad_slice_generic(x, g)
 }
 
 /// tanh-GELU of `src` into `dst` (same length), with the widest vector unit available.
@@ -194,6 +246,17 @@ impl CustomOp1 for GeluTanh {
         };
         Ok((out, shape))
     }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let xs = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut g = grad.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        g.par_chunks_mut(PAR_CHUNK)
+            .zip(xs.par_chunks(PAR_CHUNK))
+            .for_each(|(g, x)| gelu_grad_slice(x, g));
+        Ok(Some(
+            Tensor::from_vec(g, x.shape(), x.device())?.to_dtype(x.dtype())?,
+        ))
+    }
 }
 
 /// Half-precision inputs: widen a chunk to f32, apply the f32 kernel, narrow back (as candle's
@@ -217,15 +280,14 @@ fn map_half<T: Copy + Send + Sync + Default>(
     dst
 }
 
-/// tanh-GELU (`gelu-approximate`): the fused kernel on CPU tensors without gradient tracking
-/// (when [`super::fused::fused_enabled`]), candle's `gelu` otherwise.
+/// tanh-GELU (`gelu-approximate`): the fused, differentiable kernel on CPU tensors (when
+/// [`super::fused::fused_enabled`]), candle's `gelu` otherwise.
 pub fn gelu_tanh(x: &Tensor) -> candle_core::Result<Tensor> {
     let fast = super::fused::fused_enabled()
         && x.device().is_cpu()
-        && !x.track_op()
         && matches!(x.dtype(), DType::F32 | DType::BF16 | DType::F16);
     if fast {
-        x.contiguous()?.apply_op1_no_bwd(&GeluTanh)
+        x.contiguous()?.apply_op1(GeluTanh)
     } else {
         x.gelu()
     }
@@ -318,12 +380,41 @@ mod tests {
         assert!(d <= 64.0, "{d}");
     }
 
+    /// The derivative of [`gelu_f64`].
+    fn gelu_grad_f64(x: f64) -> f64 {
+        let c = (2.0 / std::f64::consts::PI).sqrt();
+        let z = c * (x + 0.044715 * x * x * x);
+        let t = z.tanh();
+        0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x * x)
+    }
+
     #[test]
-    fn tracked_tensors_keep_the_differentiable_path() {
-        let v =
-            Var::from_tensor(&Tensor::new(&[0.5f32, -1.0, 2.0], &Device::Cpu).unwrap()).unwrap();
-        let y = gelu_tanh(v.as_tensor()).unwrap();
-        let g = y.sum_all().unwrap().backward().unwrap();
-        assert!(g.get(v.as_tensor()).is_some());
+    fn fused_gelu_backward_matches_f64_and_candle() {
+        let xs = inputs();
+        let n = xs.len();
+        let v = Var::from_tensor(&Tensor::from_vec(xs.clone(), n, &Device::Cpu).unwrap()).unwrap();
+        let up: Vec<f32> = (0..n).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
+        let up = Tensor::from_vec(up, n, &Device::Cpu).unwrap();
+        let grad = |y: Tensor| {
+            let g = (y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            g.get(v.as_tensor()).unwrap().to_vec1::<f32>().unwrap()
+        };
+        let got = grad(gelu_tanh(v.as_tensor()).unwrap());
+        let candle = grad(v.as_tensor().gelu().unwrap());
+        let ups = up.to_vec1::<f32>().unwrap();
+        for (i, &x) in xs.iter().enumerate() {
+            let want = gelu_grad_f64(f64::from(x)) * f64::from(ups[i]);
+            assert!(
+                (f64::from(got[i]) - want).abs() <= 1e-6 * want.abs() + 1e-6,
+                "x {x}: fused {}, f64 {want}",
+                got[i]
+            );
+            assert!(
+                (got[i] - candle[i]).abs() <= 1e-5 * candle[i].abs() + 1e-5,
+                "x {x}: fused {}, candle {}",
+                got[i],
+                candle[i]
+            );
+        }
     }
 }

@@ -2,72 +2,26 @@
 //!
 //! The candle path (block.rs) splits heads with a transposed copy, runs the QK LayerNorm, slices
 //! and concatenates around RoPE, materialises `[B, H, chunk, S]` f32 scores, runs a separate
-//! softmax and a second matmul, then transposes back: six full copies of Q/K plus the scores, and
-//! glibc `expf` per score. Here, on CPU tensors that track no gradient:
+//! softmax and a second matmul, then transposes back: six full copies of Q/K plus the scores,
+//! each kept alive for the backward when training. Here, on CPU, two differentiable ops:
 //!
-//! - [`qk_norm_rope`]: one pass per `(token, head)` row, reading the projection output in its
-//!   `[B, S, H·hd]` layout: LayerNorm (f32, two-pass mean/variance) and, on video rows, the
-//!   interleaved RoPE rotation (diffusers `apply_rotary_emb(use_real_unbind_dim=-1)`), written
-//!   as `[B, S, H, hd]` f32 — no transposes, no cat.
-//! - [`attention`]: flash-style tiling over `(batch, head, query tile)` spread over rayon's pool.
-//!   Each tile computes `Q_t·Kᵀ·scale` with one `gemm` call into a per-thread scratch buffer
-//!   (reused across calls: no fresh pages), the row softmax with a vectorised `exp`
-//!   ([`super::activation`]) and f32 sums, `P·V` with a second `gemm` straight into the
-//!   `[B, S, H·hd]` output, then scales each row by 1/Σ. Every query row's keys fit one scratch
-//!   row (S = 17 776 at the 5B size: 64 rows × 71 KB), so the softmax is exact two-pass rather
-//!   than online rescaling across key tiles.
-//! - The causal mode (text and video queries cannot see the action keys, block.rs
-//!   `CausalMask`) is a key limit per query tile instead of an additive −∞ mask:
-//!   `exp(−∞) = 0`, so skipping those keys is the same softmax.
+//! - [`qk_norm_rope`] ([`super::fused_norm`]): one pass per `(token, head)` row, reading the
+//!   projection output in its `[B, S, H·hd]` layout: LayerNorm and, on video rows, the
+//!   interleaved RoPE rotation, written as `[B, S, H, hd]` f32 — no transposes, no cat.
+//! - [`attention`] ([`super::flash`]): flash-style tiling; the backward recomputes the
+//!   probabilities from Q, K and the saved log-sum-exp, so no `[B, H, S, S]` tensor exists.
 //!
-//! Other devices, and tensors that need gradients (training), keep the candle path; [`set_fused`]
-//! (or `VIDEOVLA_FUSED_KERNELS=0`) turns the fused kernels off process-wide, e.g. to compare.
+//! Inference and training run the same ops; other devices keep the candle path, and
+//! [`set_fused`] (or `VIDEOVLA_FUSED_KERNELS=0`) turns the fused kernels off process-wide, e.g.
+//! to compare.
 
-use super::activation::exp_sub_slice;
+pub use super::flash::attention;
 pub use super::fused::{fused_enabled, set_fused, FUSED_ENV};
+use super::fused_norm::{norm_rope, rotation};
 use super::rope::RopeTables;
-use candle_core::{DType, Device, Storage, Tensor};
-use rayon::prelude::*;
-use std::cell::RefCell;
+use candle_core::{DType, Tensor};
 
-/// Query rows per attention work item.
-const QUERY_TILE: usize = 64;
-thread_local! {
-    /// Per-thread score tile, reused across tiles and calls (no fresh pages per call).
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
-
-/// Runs `f` on the f32 data of a contiguous CPU tensor.
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
-    let (st, l) = t.storage_and_layout();
-    let off = l.contiguous_offsets().ok_or_else(|| {
-        candle_core::Error::Msg("fused attention: contiguous tensor expected".into())
-    })?;
-    match &*st {
-        Storage::Cpu(s) => Ok(f(&s.as_slice::<f32>()?[off.0..off.1])),
-        _ => candle_core::bail!("fused attention: CPU tensor expected"),
-    }
-}
-
-fn to_f32_contiguous(t: &Tensor) -> candle_core::Result<Tensor> {
-    t.to_dtype(DType::F32)?.contiguous()
-}
-
-/// A raw output pointer shared by the parallel tiles; each tile writes disjoint elements.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: tiles write disjoint (row, head) ranges of one buffer that outlives the parallel loop.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The pointer (a method, so closures capture the whole `Send` wrapper, not the field).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
-/// QK LayerNorm (+ RoPE on the video rows) of a projection output.
+/// QK LayerNorm (+ RoPE on the video rows) of a projection output, differentiable.
 ///
 /// `x` `[B, S, heads·hd]` (any float dtype), `weight`/`bias` `[hd]` f32; `rope`: the tables and
 /// the first video row and video row count (the video slice `[start, start + len)` gets table
@@ -88,12 +42,13 @@ pub fn qk_norm_rope(
     if hd * heads != d || !hd.is_multiple_of(2) {
         candle_core::bail!("qk_norm_rope: width {d} is not heads {heads} x an even head dim");
     }
-    let x = to_f32_contiguous(x)?;
-    let (w, bi) = (weight.to_vec1::<f32>()?, bias.to_vec1::<f32>()?);
-    if w.len() != hd || bi.len() != hd {
-        candle_core::bail!("qk_norm_rope: norm params of {} for head dim {hd}", w.len());
+    if weight.elem_count() != hd || bias.elem_count() != hd {
+        candle_core::bail!(
+            "qk_norm_rope: norm params of {} for head dim {hd}",
+            weight.elem_count()
+        );
     }
-    let tables = match rope {
+    let rot = match rope {
         Some((r, start, len)) => {
             if r.len() < len || r.cos.dim(1)? != hd {
                 candle_core::bail!(
@@ -101,194 +56,23 @@ pub fn qk_norm_rope(
                     r.cos.dims()
                 );
             }
-            Some((
-                to_f32_contiguous(&r.cos.narrow(0, 0, len)?)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-                to_f32_contiguous(&r.sin.narrow(0, 0, len)?)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-                start,
-                len,
-            ))
+            Some(rotation(&r.cos, &r.sin, (start, len), (s, heads))?)
         }
         None => None,
     };
-    let inv_n = 1.0 / hd as f32;
-    let eps = eps as f32;
-    let mut out = vec![0f32; b * s * d];
-    with_f32(&x, |src| {
-        out.par_chunks_mut(d)
-            .zip(src.par_chunks(d))
-            .enumerate()
-            .for_each(|(row, (o, xr))| {
-                let tok = row % s;
-                let rot = tables.as_ref().and_then(|(c, sn, start, len)| {
-                    (tok >= *start && tok < start + len).then(|| {
-                        let r = (tok - start) * hd;
-                        (&c[r..r + hd], &sn[r..r + hd])
-                    })
-                });
-                for (oh, xh) in o.chunks_exact_mut(hd).zip(xr.chunks_exact(hd)) {
-                    let mean = xh.iter().sum::<f32>() * inv_n;
-                    let var = xh.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() * inv_n;
-                    let rstd = 1.0 / (var + eps).sqrt();
-                    for ((y, &v), (&g, &be)) in oh.iter_mut().zip(xh).zip(w.iter().zip(&bi)) {
-                        *y = (v - mean) * rstd * g + be;
-                    }
-                    if let Some((c, sn)) = rot {
-                        for i in (0..hd).step_by(2) {
-                            let (a, bb) = (oh[i], oh[i + 1]);
-                            oh[i] = a * c[i] + -bb * sn[i];
-                            oh[i + 1] = bb * c[i + 1] + a * sn[i + 1];
-                        }
-                    }
-                }
-            })
-    })?;
-    let t = Tensor::from_vec(out, (b, s, heads, hd), &Device::Cpu)?;
+    let t = norm_rope(x, weight, bias, hd, eps, rot)?.reshape((b, s, heads, hd))?;
     match round_to {
         Some(dt) if dt != DType::F32 => t.to_dtype(dt)?.to_dtype(DType::F32),
         _ => Ok(t),
     }
 }
 
-/// Scaled dot-product attention over heads, f32 on CPU.
-///
-/// `q`, `k`, `v` `[B, S, heads, hd]` (contiguous after an f32 cast); returns `[B, S, heads·hd]`
-/// f32 = `softmax(q·kᵀ·scale)·v` per head. `limit` = Some(r): query rows `< r` see only keys
-/// `< r` (the causal mode's hidden action keys); rows `≥ r` see every key.
-pub fn attention(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    scale: f64,
-    limit: Option<usize>,
-) -> candle_core::Result<Tensor> {
-    let (b, s, h, hd) = q.dims4()?;
-    if k.dims() != q.dims() || v.dims() != q.dims() {
-        candle_core::bail!(
-            "fused attention: q {:?}, k {:?}, v {:?} must match",
-            q.dims(),
-            k.dims(),
-            v.dims()
-        );
-    }
-    let limit = limit.unwrap_or(s).min(s);
-    let (q, k, v) = (
-        to_f32_contiguous(q)?,
-        to_f32_contiguous(k)?,
-        to_f32_contiguous(v)?,
-    );
-    // Tiles: (batch, head, first row, rows, visible keys); tiles never straddle `limit`.
-    let mut tiles = Vec::new();
-    for bi in 0..b {
-        for hi in 0..h {
-            for (lo, hi_row, keys) in [(0, limit, limit), (limit, s, s)] {
-                let mut r = lo;
-                while r < hi_row {
-                    let n = QUERY_TILE.min(hi_row - r);
-                    tiles.push((bi, hi, r, n, keys));
-                    r += n;
-                }
-            }
-        }
-    }
-    let row = (h * hd) as isize;
-    let mut out = vec![0f32; b * s * h * hd];
-    let dst = OutPtr(out.as_mut_ptr());
-    with_f32(&q, |qs| {
-        with_f32(&k, |ks| {
-            with_f32(&v, |vs| {
-                tiles.par_iter().for_each(|&(bi, hi, r0, n, keys)| {
-                    SCRATCH.with(|sc| {
-                        let mut sc = sc.borrow_mut();
-                        if sc.len() < n * keys {
-                            sc.resize(n * keys, 0.0);
-                        }
-                        let scores = &mut sc[..n * keys];
-                        let head = hi * hd;
-                        let qp = qs[(bi * s + r0) * h * hd + head..].as_ptr();
-                        let kp = ks[bi * s * h * hd + head..].as_ptr();
-                        let vp = vs[bi * s * h * hd + head..].as_ptr();
-                        // SAFETY: every pointer/stride pair addresses elements inside its
-                        // buffer: rows r0..r0+n (< s) and keys 0..keys (≤ s) of batch bi, head
-                        // hi; `scores` is n x keys row-major.
-                        unsafe {
-                            // scores[i, j] = scale · Σ_d q[r0+i, d] k[j, d]
-                            gemm::gemm(
-                                n,
-                                keys,
-                                hd,
-                                scores.as_mut_ptr(),
-                                1,
-                                keys as isize,
-                                false,
-                                qp,
-                                1,
-                                row,
-                                kp,
-                                row,
-                                1,
-                                0.0,
-                                scale as f32,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
-                        }
-                        let mut inv = [0f32; QUERY_TILE];
-                        for (i, sr) in scores.chunks_exact_mut(keys).enumerate() {
-                            let max = sr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                            inv[i] = 1.0 / exp_sub_slice(sr, max);
-                        }
-                        let op = unsafe { dst.get().add((bi * s + r0) * h * hd + head) };
-                        // SAFETY: as above; the destination rows r0..r0+n of head hi are
-                        // written by this tile only.
-                        unsafe {
-                            // out[r0+i, head] = Σ_j p[i, j] v[j, head]
-                            gemm::gemm(
-                                n,
-                                hd,
-                                keys,
-                                op,
-                                1,
-                                row,
-                                false,
-                                scores.as_ptr(),
-                                1,
-                                keys as isize,
-                                vp,
-                                1,
-                                row,
-                                0.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
-                            for (i, &iv) in inv.iter().enumerate().take(n) {
-                                let orow = std::slice::from_raw_parts_mut(op.add(i * h * hd), hd);
-                                orow.iter_mut().for_each(|o| *o *= iv);
-                            }
-                        }
-                    })
-                })
-            })
-        })
-    })???;
-    Tensor::from_vec(out, (b, s, h * hd), &Device::Cpu)
-}
-
-/// Whether the fused path applies to these tensors: fused kernels on, CPU, f32/bf16, and no
-/// gradient tracking (the custom kernels have no backward).
+/// Whether the fused path applies to these tensors: fused kernels on, CPU, f32/bf16.
 pub fn usable(ts: &[&Tensor]) -> bool {
     fused_enabled()
-        && ts.iter().all(|t| {
-            t.device().is_cpu() && !t.track_op() && matches!(t.dtype(), DType::F32 | DType::BF16)
-        })
+        && ts
+            .iter()
+            .all(|t| t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::BF16))
 }
 
 /// The attention block after the Q/K/V projections, fused: returns `[B, S, heads·hd]` in the
@@ -326,8 +110,11 @@ pub fn fused_attention(
 mod tests {
     use super::*;
     use crate::models::transformer::RopeGrid;
+    use candle_core::Device;
 
-    /// The candle reference: the exact op sequence of model.rs `Attention::forward`.
+    /// The candle reference: the op sequence of block.rs `Attention::forward` (with the RoPE
+    /// rotation of `RopeTables::apply` written out), computed in `dt` (f32, or f64 for the
+    /// gradient checks; the result is cast back to f32).
     #[allow(clippy::too_many_arguments)]
     fn reference(
         q: &Tensor,
@@ -338,11 +125,13 @@ mod tests {
         nk: (&Tensor, &Tensor),
         rope: Option<(&RopeTables, usize, usize)>,
         limit: Option<usize>,
+        dt: DType,
     ) -> Tensor {
         let (b, s, d) = q.dims3().unwrap();
         let hd = d / heads;
+        let c = |t: &Tensor| t.to_dtype(dt).unwrap();
         let split = |t: &Tensor| {
-            t.reshape((b, s, heads, hd))
+            c(t).reshape((b, s, heads, hd))
                 .unwrap()
                 .transpose(1, 2)
                 .unwrap()
@@ -350,16 +139,28 @@ mod tests {
                 .unwrap()
         };
         let ln = |t: &Tensor, (w, bb): (&Tensor, &Tensor)| {
-            candle_nn::ops::layer_norm(&t.to_dtype(DType::F32).unwrap(), w, bb, 1e-6).unwrap()
+            candle_nn::ops::layer_norm_slow(t, &c(w), &c(bb), 1e-6).unwrap()
         };
         let mut qh = ln(&split(q), nq);
         let mut kh = ln(&split(k), nk);
         if let Some((r, start, len)) = rope {
+            let apply = |x: &Tensor| {
+                let (b, h, n, d) = x.dims4().unwrap();
+                let pairs = x.reshape((b, h, n, d / 2, 2)).unwrap();
+                let a = pairs.narrow(4, 0, 1).unwrap();
+                let bb = pairs.narrow(4, 1, 1).unwrap();
+                let rot = Tensor::cat(&[&bb.neg().unwrap(), &a], 4)
+                    .unwrap()
+                    .reshape((b, h, n, d))
+                    .unwrap();
+                let cos = c(&r.cos.narrow(0, 0, n).unwrap());
+                let sin = c(&r.sin.narrow(0, 0, n).unwrap());
+                (x.broadcast_mul(&cos).unwrap() + rot.broadcast_mul(&sin).unwrap()).unwrap()
+            };
             let rot = |t: &Tensor| {
                 let parts = [
                     t.narrow(2, 0, start).unwrap(),
-                    r.apply(&t.narrow(2, start, len).unwrap().contiguous().unwrap())
-                        .unwrap(),
+                    apply(&t.narrow(2, start, len).unwrap().contiguous().unwrap()),
                     t.narrow(2, start + len, s - start - len).unwrap(),
                 ];
                 Tensor::cat(&parts, 2).unwrap()
@@ -367,7 +168,7 @@ mod tests {
             qh = rot(&qh);
             kh = rot(&kh);
         }
-        let vh = split(v).to_dtype(DType::F32).unwrap();
+        let vh = split(v);
         let scale = 1.0 / (hd as f64).sqrt();
         let mut scores = (qh.matmul(&kh.t().unwrap()).unwrap() * scale).unwrap();
         if let Some(lim) = limit {
@@ -376,14 +177,16 @@ mod tests {
                 row[lim..].iter_mut().for_each(|c| *c = f32::NEG_INFINITY);
             }
             let m = Tensor::from_vec(m, (s, s), &Device::Cpu).unwrap();
-            scores = scores.broadcast_add(&m).unwrap();
+            scores = scores.broadcast_add(&c(&m)).unwrap();
         }
-        let p = candle_nn::ops::softmax_last_dim(&scores).unwrap();
+        let p = candle_nn::ops::softmax(&scores, candle_core::D::Minus1).unwrap();
         p.matmul(&vh)
             .unwrap()
             .transpose(1, 2)
             .unwrap()
             .reshape((b, s, d))
+            .unwrap()
+            .to_dtype(DType::F32)
             .unwrap()
     }
 
@@ -437,6 +240,7 @@ mod tests {
             (&nk.0, &nk.1),
             rope,
             limit,
+            DType::F32,
         );
         let got = fused_attention(
             &q,
@@ -499,7 +303,7 @@ mod tests {
     }
 
     #[test]
-    fn bf16_inputs_stay_close_and_tracked_inputs_fall_back() {
+    fn bf16_inputs_stay_close() {
         let dev = Device::Cpu;
         let (b, s, heads, hd) = (1, 50, 2, 16);
         let d = heads * hd;
@@ -536,18 +340,117 @@ mod tests {
         assert_eq!(bf_out.dtype(), DType::BF16);
         let e = rel_l2(&bf_out.to_dtype(DType::F32).unwrap(), &f32_out);
         assert!(e < 2e-2, "{e}");
-        let var = candle_core::Var::from_tensor(&q).unwrap();
-        assert!(fused_attention(
-            var.as_tensor(),
-            &k,
-            &v,
-            heads,
-            (&w, &z, 1e-6),
-            (&w, &z, 1e-6),
-            None,
-            None
+    }
+
+    /// Gradients of `Σ out ∘ R` with respect to q, k, v and both norms' weight and bias: the
+    /// fused ops' backward against the candle-op graph's.
+    fn grad_case(
+        b: usize,
+        text: usize,
+        grid: (usize, usize, usize),
+        act: usize,
+        heads: usize,
+        hd: usize,
+        causal: bool,
+    ) {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        let video = grid.0 * grid.1 * grid.2;
+        let s = text + video + act;
+        let d = heads * hd;
+        let var = |t: Tensor| Var::from_tensor(&t).unwrap();
+        let seed = (b * 1000 + s * 10 + heads) as u64;
+        let r = |i: u64, std: f32| crate::test_util::seeded_randn(seed + i, 0.0, std, (b, s, d));
+        let (q, k, v) = (var(r(1, 2.0)), var(r(2, 2.0)), var(r(3, 1.0)));
+        let p = |i: u64, mean: f32| var(crate::test_util::seeded_randn(seed + i, mean, 0.3, hd));
+        let (wq, bq, wk, bk) = (p(4, 1.0), p(5, 0.0), p(6, 1.0), p(7, 0.0));
+        let upstream = r(8, 1.0);
+        let tables = RopeTables::new(hd, grid, RopeGrid::Integer, (grid.1, grid.2), &dev).unwrap();
+        let rope = Some((&tables, text, video));
+        let limit = causal.then_some(text + video);
+        let loss = |out: Tensor| (out * &upstream).unwrap().sum_all().unwrap();
+        let graph = |dt| {
+            loss(reference(
+                q.as_tensor(),
+                k.as_tensor(),
+                v.as_tensor(),
+                heads,
+                (wq.as_tensor(), bq.as_tensor()),
+                (wk.as_tensor(), bk.as_tensor()),
+                rope,
+                limit,
+                dt,
+            ))
+            .backward()
+            .unwrap()
+        };
+        let (want, candle32) = (graph(DType::F64), graph(DType::F32));
+        let got = loss(
+            fused_attention(
+                q.as_tensor(),
+                k.as_tensor(),
+                v.as_tensor(),
+                heads,
+                (wq.as_tensor(), bq.as_tensor(), 1e-6),
+                (wk.as_tensor(), bk.as_tensor(), 1e-6),
+                rope,
+                limit,
+            )
+            .unwrap()
+            .unwrap(),
         )
-        .unwrap()
-        .is_none());
+        .backward()
+        .unwrap();
+        for (name, t) in [
+            ("q", &q),
+            ("k", &k),
+            ("v", &v),
+            ("norm_q.weight", &wq),
+            ("norm_q.bias", &bq),
+            ("norm_k.weight", &wk),
+            ("norm_k.bias", &bk),
+        ] {
+            let grad = |g: &candle_core::backprop::GradStore| {
+                g.get(t.as_tensor())
+                    .unwrap_or_else(|| panic!("no gradient for {name}"))
+                    .clone()
+            };
+            let w = grad(&want);
+            // rel-L2, or the plain max error where the exact gradient is zero (a key-norm bias
+            // that RoPE leaves unrotated: softmax ignores a shift shared by every key).
+            let err = |g: &Tensor| {
+                let n = w
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                if n == 0.0 {
+                    crate::test_util::max_abs_diff(g, &w)
+                } else {
+                    rel_l2(g, &w)
+                }
+            };
+            let (e, e32) = (err(&grad(&got)), err(&grad(&candle32)));
+            // The norm-bias gradients are sums over rows that nearly cancel (softmax ignores a
+            // shift shared by every key; only RoPE breaks it), where the candle graph's own f32
+            // error can pass 1e-6: there the bound is 1.5x the candle graph's error.
+            assert!(
+                e <= 1e-6f32.max(1.5 * e32),
+                "b {b} s {s} heads {heads} hd {hd} causal {causal}: d{name} rel-L2 {e} \
+                 against f64 (candle f32 graph: {e32})"
+            );
+        }
+    }
+
+    #[test]
+    fn fused_gradients_match_candle_ops() {
+        // Odd sizes: tiles of 64 with remainders, text/video/action splits off tile boundaries.
+        grad_case(2, 7, (2, 3, 5), 6, 3, 16, false);
+        grad_case(2, 7, (2, 3, 5), 6, 3, 16, true);
+        grad_case(1, 70, (1, 4, 9), 5, 2, 64, true);
+        grad_case(1, 1, (1, 1, 1), 0, 1, 8, false);
+        grad_case(3, 13, (3, 5, 7), 6, 2, 32, true);
     }
 }

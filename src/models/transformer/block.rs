@@ -123,8 +123,8 @@ impl Attention {
             self.to_k.forward(x)?,
             self.to_v.forward(x)?,
         );
-        // Inference on CPU: fused QK-norm/RoPE + tiled attention (attention.rs); the causal mask
-        // hides the action keys from the first text + video rows.
+        // On CPU: fused QK-norm/RoPE + flash attention (attention.rs), training and inference
+        // alike; the causal mask hides the action keys from the first text + video rows.
         let fused_rope = rope.map(|r| (r, lay.text, lay.video));
         let limit = mask.map(|m| m.limit);
         let (nq, nk) = (self.norm_q.params(), self.norm_k.params());

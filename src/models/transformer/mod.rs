@@ -11,7 +11,8 @@
 //! file: `embeddings.rs` (time embedding, `CogVideoXPatchEmbed`), `action.rs` (action tokens),
 //! `block.rs` (`CogVideoXBlock`, attention mask), `norm.rs`, `head.rs` (output heads,
 //! unpatchify), `rope.rs` / `sincos.rs` (positional tables, cached per grid by `grid_cache.rs`).
-//! `attention.rs` / `activation.rs` are the fused CPU kernels behind the switch in `fused.rs`.
+//! `attention.rs` / `activation.rs` are the fused CPU kernels behind the switch in `fused.rs`,
+//! all differentiable: `flash.rs` (attention) and `fused_norm.rs` (LayerNorm, QK-norm + RoPE).
 
 pub mod action;
 pub mod activation;
@@ -19,7 +20,9 @@ pub mod attention;
 pub mod block;
 pub mod config;
 pub mod embeddings;
+pub mod flash;
 pub mod fused;
+pub mod fused_norm;
 pub mod grid_cache;
 pub mod head;
 pub mod inputs;

@@ -6,7 +6,7 @@ use crate::Result;
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
-/// LayerNorm computed in f32 (fused kernel at inference, differentiable ops when training).
+/// LayerNorm computed in f32 (the fused differentiable kernel on CPU, candle ops elsewhere).
 #[derive(Debug, Clone)]
 pub struct LayerNorm32 {
     weight: Tensor,
@@ -34,6 +34,18 @@ impl LayerNorm32 {
     /// Returns f32.
     pub fn forward_f32(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.to_dtype(DType::F32)?;
+        if super::fused::fused_enabled() && x.device().is_cpu() {
+            // One differentiable pass (fused_norm.rs) instead of candle's op chain.
+            let d = self.weight.elem_count();
+            return Ok(super::fused_norm::norm_rope(
+                &x,
+                &self.weight,
+                &self.bias,
+                d,
+                self.eps,
+                None,
+            )?);
+        }
         let y = if x.track_op() || self.weight.track_op() {
             candle_nn::ops::layer_norm_slow(&x, &self.weight, &self.bias, self.eps as f32)?
         } else {
