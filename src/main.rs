@@ -6,6 +6,8 @@ mod cli;
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    // Before any tensor exists: freed activation buffers are reused, not unmapped.
+    videovla::util::alloc::tune_for_tensors();
     let args = cli::Cli::parse();
     cli::init_logging(&args.global);
     match cli::run(args) {

@@ -1,7 +1,8 @@
-//! Infrastructure shared by every layer: atomic file writes ([`fs`]), process measurements
+//! Infrastructure shared by every layer: allocator tuning ([`alloc`]), atomic file writes ([`fs`]), process measurements
 //! ([`proc`]), the seeded random streams ([`rng`]), message helpers ([`text`]) and finiteness
 //! checks on model outputs ([`finite`]).
 
+pub mod alloc;
 pub mod finite;
 pub mod fs;
 pub mod proc;

@@ -3,6 +3,7 @@
 
 use super::config::TransformerConfig;
 use super::lora::LoraLinear;
+use super::modulate::gate_add;
 use super::norm::{LayerNorm32, LayerNormZero};
 use super::rope::RopeTables;
 use crate::Result;
@@ -238,14 +239,14 @@ impl Block {
             ctx.mask,
         )?;
         let n = a.dim(1)? - l;
-        let h = (h + a.narrow(1, l, n)?.broadcast_mul(&hn.gate)?)?;
-        let e = (e + a.narrow(1, 0, l)?.broadcast_mul(&en.gate)?)?;
+        let h = gate_add(h, &a.narrow(1, l, n)?, &hn.gate)?;
+        let e = gate_add(e, &a.narrow(1, 0, l)?, &en.gate)?;
         let (hn, en) = self.norm2.forward(&h, &e, ctx.temb, action)?;
         let f = self
             .ff
             .forward(&Tensor::cat(&[&en.normed, &hn.normed], 1)?)?;
-        let h = (h + f.narrow(1, l, n)?.broadcast_mul(&hn.gate)?)?;
-        let e = (e + f.narrow(1, 0, l)?.broadcast_mul(&en.gate)?)?;
+        let h = gate_add(&h, &f.narrow(1, l, n)?, &hn.gate)?;
+        let e = gate_add(&e, &f.narrow(1, 0, l)?, &en.gate)?;
         Ok((h, e))
     }
 }

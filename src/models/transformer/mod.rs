@@ -12,7 +12,8 @@
 //! `block.rs` (`CogVideoXBlock`, attention mask), `norm.rs`, `head.rs` (output heads,
 //! unpatchify), `rope.rs` / `sincos.rs` (positional tables, cached per grid by `grid_cache.rs`).
 //! `attention.rs` / `activation.rs` are the fused CPU kernels behind the switch in `fused.rs`,
-//! all differentiable: `flash.rs` (attention) and `fused_norm.rs` (LayerNorm, QK-norm + RoPE).
+//! all differentiable: `flash.rs` (attention), `fused_norm.rs` (LayerNorm, QK-norm + RoPE) and
+//! `modulate.rs` (adaLN modulation, gated residuals).
 
 pub mod action;
 pub mod activation;
@@ -30,6 +31,7 @@ pub mod keymap;
 pub mod load;
 pub mod lora;
 pub mod model;
+pub mod modulate;
 pub mod norm;
 pub mod rope;
 pub mod sincos;

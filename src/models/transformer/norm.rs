@@ -2,6 +2,7 @@
 //! `CogVideoXLayerNormZero` (the blocks' adaLN-zero) and `AdaLayerNorm` (the output heads).
 
 use super::config::TransformerConfig;
+use super::modulate::{modulate, GroupMod};
 use crate::Result;
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -69,18 +70,11 @@ pub(crate) fn silu(x: &Tensor) -> Result<Tensor> {
     Ok(candle_nn::ops::silu(x)?)
 }
 
-/// `x * (1 + scale) + shift` with `[B, D]` modulation broadcast over tokens.
-fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-    let scale = (scale.unsqueeze(1)? + 1.0)?;
-    Ok(x.broadcast_mul(&scale)?
-        .broadcast_add(&shift.unsqueeze(1)?)?)
-}
-
 /// One modulated stream of [`LayerNormZero::forward`]: normalised tokens and their gate
-/// (`[B, 1, D]`, or `[B, N + K, D]` per token with an action time embedding).
+/// (one `[B, D]` row, or two with an action time embedding: video, then action tokens).
 pub struct Modulated {
     pub normed: Tensor,
-    pub gate: Tensor,
+    pub gate: GroupMod,
 }
 
 /// `CogVideoXLayerNormZero`: SiLU -> Linear(time -> 6D) chunks
@@ -105,8 +99,8 @@ impl LayerNormZero {
     /// `action` = (action time embedding, video token count) for asynchronous noising: the
     /// `h` tokens after the first `n` (the action tokens) take shift/scale/gate from the same
     /// `linear` applied to the action embedding (no new parameters; per-group modulation of the
-    /// "img" stream), and the gate becomes per token `[B, N + K, D]`. None = diffusers
-    /// `CogVideoXLayerNormZero.forward` exactly (one modulation for all `h` tokens).
+    /// "img" stream). None = diffusers `CogVideoXLayerNormZero.forward` exactly (one modulation
+    /// for all `h` tokens).
     pub fn forward(
         &self,
         h: &Tensor,
@@ -115,37 +109,23 @@ impl LayerNormZero {
         action: Option<(&Tensor, usize)>,
     ) -> Result<(Modulated, Modulated)> {
         let m = self.linear.forward(&silu(temb)?)?.chunk(6, 1)?;
-        let hidden = match action {
-            None => Modulated {
-                normed: modulate(&self.norm.forward(h)?, &m[0], &m[1])?,
-                gate: m[2].unsqueeze(1)?,
-            },
+        let one = GroupMod::single;
+        let (shift, scale, gate) = match action {
+            None => (one(&m[0])?, one(&m[1])?, one(&m[2])?),
             Some((atemb, n)) => {
                 let ma = self.linear.forward(&silu(atemb)?)?.chunk(6, 1)?;
-                let (b, s, d) = h.dims3()?;
-                let k = s - n;
-                // LayerNorm is per token, so normalising once and splitting is exact.
-                let hn = self.norm.forward(h)?;
-                let normed = Tensor::cat(
-                    &[
-                        modulate(&hn.narrow(1, 0, n)?, &m[0], &m[1])?,
-                        modulate(&hn.narrow(1, n, k)?, &ma[0], &ma[1])?,
-                    ],
-                    1,
-                )?;
-                let gate = Tensor::cat(
-                    &[
-                        m[2].unsqueeze(1)?.broadcast_as((b, n, d))?,
-                        ma[2].unsqueeze(1)?.broadcast_as((b, k, d))?,
-                    ],
-                    1,
-                )?;
-                Modulated { normed, gate }
+                let two = |i: usize| GroupMod::split(&m[i], &ma[i], n);
+                (two(0)?, two(1)?, two(2)?)
             }
         };
+        // LayerNorm is per token, so one norm then per-group modulation is exact.
+        let hidden = Modulated {
+            normed: modulate(&self.norm.forward(h)?, &shift, &scale)?,
+            gate,
+        };
         let encoder = Modulated {
-            normed: modulate(&self.norm.forward(e)?, &m[3], &m[4])?,
-            gate: m[5].unsqueeze(1)?,
+            normed: modulate(&self.norm.forward(e)?, &one(&m[3])?, &one(&m[4])?)?,
+            gate: one(&m[5])?,
         };
         Ok((hidden, encoder))
     }
@@ -175,6 +155,7 @@ impl AdaLayerNorm {
 
     pub fn forward(&self, x: &Tensor, temb: &Tensor) -> Result<Tensor> {
         let m = self.linear.forward(&silu(temb)?)?.chunk(2, 1)?;
-        modulate(&self.norm.forward(x)?, &m[0], &m[1])
+        let one = GroupMod::single;
+        modulate(&self.norm.forward(x)?, &one(&m[0])?, &one(&m[1])?)
     }
 }
