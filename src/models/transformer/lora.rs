@@ -149,7 +149,14 @@ impl LoraLinear {
 
 impl Module for LoraLinear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = self.base.forward(x)?;
+        // The bias through the fused op (modulate.rs): its backward sums rows in parallel.
+        let y = match self.base.bias() {
+            Some(b) => {
+                let y = Linear::new(self.base.weight().clone(), None).forward(x)?;
+                super::modulate::bias_add(&y, b).map_err(candle_core::Error::wrap)?
+            }
+            None => self.base.forward(x)?,
+        };
         match &self.adapter {
             None => Ok(y),
             // PEFT order: lora_B(lora_A(x)) * scaling, added to the base output.

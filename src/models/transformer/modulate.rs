@@ -1,4 +1,5 @@
-//! The adaLN modulation and the gated residual of the DiT blocks as differentiable CPU ops.
+//! The adaLN modulation, the gated residual and the Linear bias of the DiT blocks as
+//! differentiable CPU ops.
 //!
 //! `modulate`: `x·(1 + scale) + shift`; `gate_add`: `h + a·gate`; both with `[B, G, D]`
 //! modulation broadcast over the tokens of each group: G = 1 (diffusers), or G = 2 where the
@@ -278,6 +279,85 @@ pub fn gate_add(h: &Tensor, a: &Tensor, gate: &GroupMod) -> Result<Tensor> {
     Ok((h + a.broadcast_mul(&gate.expand(n)?)?)?)
 }
 
+/// `y + bias` over rows of `D`: the Linear layers' bias, whose candle backward is a strided sum
+/// over every token.
+struct BiasAdd;
+
+impl candle_core::CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "videovla-bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (y, bias) = (slice(s1, l1, "input")?, slice(s2, l2, "bias")?);
+        let d = bias.len();
+        if l1.shape().dims().last() != Some(&d) {
+            candle_core::bail!(
+                "bias add: input {:?} with bias {:?}",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let mut out = vec![0f32; y.len()];
+        out.par_chunks_mut(d * TOKEN_CHUNK)
+            .zip(y.par_chunks(d * TOKEN_CHUNK))
+            .for_each(|(o, yc)| {
+                for (or, yr) in o.chunks_exact_mut(d).zip(yc.chunks_exact(d)) {
+                    for j in 0..d {
+                        or[j] = yr[j] + bias[j];
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = bias.elem_count();
+        let gs = to_vec(dy)?;
+        let partials: Vec<Vec<f64>> = gs
+            .par_chunks(d * TOKEN_CHUNK)
+            .map(|gc| {
+                let mut acc = vec![0f64; d];
+                for gr in gc.chunks_exact(d) {
+                    acc.iter_mut()
+                        .zip(gr)
+                        .for_each(|(a, &g)| *a += f64::from(g));
+                }
+                acc
+            })
+            .collect();
+        let mut db = vec![0f64; d];
+        for p in &partials {
+            db.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+        }
+        let db: Vec<f32> = db.into_iter().map(|x| x as f32).collect();
+        Ok((
+            Some(dy.clone()),
+            Some(Tensor::from_vec(db, d, bias.device())?),
+        ))
+    }
+}
+
+/// `y + bias` with `bias` `[D]` broadcast over the leading dims of `y` (a Linear layer's bias).
+pub fn bias_add(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if fused(&[y, bias]) && bias.rank() == 1 {
+        return Ok(y.contiguous()?.apply_op2(&bias.contiguous()?, BiasAdd)?);
+    }
+    Ok(y.broadcast_add(bias)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -340,6 +420,33 @@ mod tests {
         check(2, 2 * TOKEN_CHUNK + 7, 13, Some(TOKEN_CHUNK + 5));
         check(1, 5, 8, Some(5));
         check(2, 1, 4, None);
+    }
+
+    #[test]
+    fn fused_bias_add_matches_candle_ops() {
+        let y = Var::from_tensor(&seeded_randn(
+            1,
+            0.0,
+            1.0,
+            &[2, 2 * TOKEN_CHUNK + 3, 11][..],
+        ))
+        .unwrap();
+        let b = Var::from_tensor(&seeded_randn(2, 0.0, 1.0, &[11][..])).unwrap();
+        let up = seeded_randn(3, 0.0, 1.0, y.dims());
+        let run = |out: Tensor| {
+            let g = (&out * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            (out, g)
+        };
+        let (fo, fg) = run(bias_add(y.as_tensor(), b.as_tensor()).unwrap());
+        let (wo, wg) = run(y.as_tensor().broadcast_add(b.as_tensor()).unwrap());
+        assert_eq!(crate::test_util::max_abs_diff(&fo, &wo), 0.0);
+        for t in [&y, &b] {
+            let e = rel_l2(
+                fg.get(t.as_tensor()).unwrap(),
+                wg.get(t.as_tensor()).unwrap(),
+            );
+            assert!(e <= 1e-6, "rel-L2 {e}");
+        }
     }
 
     #[test]
