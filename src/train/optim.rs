@@ -36,7 +36,11 @@ impl AdamW {
             .iter()
             .map(|(_, v)| v.as_tensor().zeros_like())
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let v = m.clone();
+        // Separate storages: the CPU update writes the moments in place.
+        let v = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().zeros_like())
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             vars,
             m,
@@ -76,18 +80,19 @@ impl AdamW {
                     var.dims()
                 )));
             }
-            let w = var.as_tensor();
-            let w = if p.weight_decay != 0.0 {
-                (w * (1.0 - lr * p.weight_decay))?
-            } else {
-                w.clone()
+            let k = StepConsts {
+                p,
+                lr,
+                bc2_sqrt,
+                step_size,
             };
-            // torch: exp_avg.lerp_(grad, 1 - beta1) == m + (1-β1)(g - m).
-            let m = (&self.m[i] + ((&g - &self.m[i])? * (1.0 - p.beta1))?)?;
-            let v = ((&self.v[i] * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
-            let denom = ((v.sqrt()? / bc2_sqrt)? + p.eps)?;
-            let upd = ((&m / &denom)? * step_size)?;
-            var.set(&(w - upd)?)?;
+            let w = var.as_tensor();
+            if in_place::usable(w, &self.m[i], &self.v[i], &g) {
+                in_place::step(w, &self.m[i], &self.v[i], &g.contiguous()?, k.rounded())?;
+                continue;
+            }
+            let (w, m, v) = tensor_update(w, &self.m[i], &self.v[i], &g, k)?;
+            var.set(&w)?;
             self.m[i] = m;
             self.v[i] = v;
         }
@@ -143,6 +148,214 @@ impl AdamW {
             self.v[i] = v;
         }
         self.step = get(STEP_KEY)?.to_vec1::<f64>()?[0] as u64;
+        Ok(())
+    }
+}
+
+/// The per-step scalars of one AdamW update.
+#[derive(Clone, Copy)]
+struct StepConsts {
+    p: AdamWParams,
+    lr: f64,
+    bc2_sqrt: f64,
+    step_size: f64,
+}
+
+impl StepConsts {
+    /// Rounded to f32 as candle's `affine` rounds them (for the in-place kernels).
+    fn rounded(self) -> in_place::Consts {
+        let p = self.p;
+        in_place::Consts {
+            one_minus_beta1: (1.0 - p.beta1) as f32,
+            beta2: p.beta2 as f32,
+            one_minus_beta2: (1.0 - p.beta2) as f32,
+            inv_bc2_sqrt: (1.0 / self.bc2_sqrt) as f32,
+            eps: p.eps as f32,
+            step_size: self.step_size as f32,
+            decay: (p.weight_decay != 0.0).then_some((1.0 - self.lr * p.weight_decay) as f32),
+        }
+    }
+}
+
+/// The update with candle ops, any device: returns the new (w, m, v).
+fn tensor_update(
+    w: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    g: &Tensor,
+    k: StepConsts,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let p = k.p;
+    let w = if p.weight_decay != 0.0 {
+        (w * (1.0 - k.lr * p.weight_decay))?
+    } else {
+        w.clone()
+    };
+    // torch: exp_avg.lerp_(grad, 1 - beta1) == m + (1-β1)(g - m).
+    let m = (m + ((g - m)? * (1.0 - p.beta1))?)?;
+    let v = ((v * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
+    let denom = ((v.sqrt()? / k.bc2_sqrt)? + p.eps)?;
+    let upd = ((&m / &denom)? * k.step_size)?;
+    Ok(((w - upd)?, m, v))
+}
+
+/// The AdamW update on CPU f32 tensors in place: three passes over the parameter, its moments
+/// and its gradient instead of ten candle ops with a fresh tensor each. The float operations are
+/// those of the tensor path, in the same order (candle's `affine` is `x·mul + add` in f32), so
+/// both paths give the same bits.
+mod in_place {
+    use candle_core::{
+        backend::BackendStorage, CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor,
+    };
+    use rayon::prelude::*;
+
+    /// Elements per parallel work item.
+    const CHUNK: usize = 1 << 15;
+
+    /// The step's constants, rounded to f32 as the tensor path's `affine` rounds them.
+    #[derive(Clone, Copy)]
+    pub struct Consts {
+        pub one_minus_beta1: f32,
+        pub beta2: f32,
+        pub one_minus_beta2: f32,
+        pub inv_bc2_sqrt: f32,
+        pub eps: f32,
+        pub step_size: f32,
+        pub decay: Option<f32>,
+    }
+
+    /// CPU, f32, contiguous, and the fused kernels on.
+    pub fn usable(w: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor) -> bool {
+        crate::models::transformer::fused::fused_enabled()
+            && [w, m, v, g].iter().all(|t| {
+                t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.elem_count() > 0
+            })
+            && [w, m, v].iter().all(|t| t.is_contiguous())
+    }
+
+    fn src<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+        let (a, b) = l
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("AdamW: contiguous tensor expected".into()))?;
+        match s {
+            CpuStorage::F32(v) => Ok(&v[a..b]),
+            _ => candle_core::bail!("AdamW: f32 expected, got {:?}", s.dtype()),
+        }
+    }
+
+    fn dst<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
+        let (a, b) = l
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("AdamW: contiguous tensor expected".into()))?;
+        match s {
+            CpuStorage::F32(v) => Ok(&mut v[a..b]),
+            _ => candle_core::bail!("AdamW: f32 expected"),
+        }
+    }
+
+    /// `m ← m + (g − m)·(1 − β1)`.
+    struct Moment1(Consts);
+    /// `v ← v·β2 + g²·(1 − β2)`.
+    struct Moment2(Consts);
+    /// `w ← w·decay − (m / (√v·inv_bc2 + ε))·step_size`.
+    struct Update(Consts);
+
+    impl InplaceOp2 for Moment1 {
+        fn name(&self) -> &'static str {
+            "videovla-adamw-m"
+        }
+        fn cpu_fwd(
+            &self,
+            d: &mut CpuStorage,
+            dl: &Layout,
+            g: &CpuStorage,
+            gl: &Layout,
+        ) -> candle_core::Result<()> {
+            let (m, g) = (dst(d, dl)?, src(g, gl)?);
+            let c = self.0.one_minus_beta1;
+            m.par_chunks_mut(CHUNK)
+                .zip(g.par_chunks(CHUNK))
+                .for_each(|(m, g)| {
+                    m.iter_mut().zip(g).for_each(|(m, &g)| *m += (g - *m) * c);
+                });
+            Ok(())
+        }
+    }
+
+    impl InplaceOp2 for Moment2 {
+        fn name(&self) -> &'static str {
+            "videovla-adamw-v"
+        }
+        fn cpu_fwd(
+            &self,
+            d: &mut CpuStorage,
+            dl: &Layout,
+            g: &CpuStorage,
+            gl: &Layout,
+        ) -> candle_core::Result<()> {
+            let (v, g) = (dst(d, dl)?, src(g, gl)?);
+            let Consts {
+                beta2,
+                one_minus_beta2,
+                ..
+            } = self.0;
+            v.par_chunks_mut(CHUNK)
+                .zip(g.par_chunks(CHUNK))
+                .for_each(|(v, g)| {
+                    v.iter_mut()
+                        .zip(g)
+                        .for_each(|(v, &g)| *v = *v * beta2 + g * g * one_minus_beta2);
+                });
+            Ok(())
+        }
+    }
+
+    impl InplaceOp3 for Update {
+        fn name(&self) -> &'static str {
+            "videovla-adamw-update"
+        }
+        fn cpu_fwd(
+            &self,
+            d: &mut CpuStorage,
+            dl: &Layout,
+            m: &CpuStorage,
+            ml: &Layout,
+            v: &CpuStorage,
+            vl: &Layout,
+        ) -> candle_core::Result<()> {
+            let (w, m, v) = (dst(d, dl)?, src(m, ml)?, src(v, vl)?);
+            let c = self.0;
+            w.par_chunks_mut(CHUNK)
+                .zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))
+                .for_each(|(w, (m, v))| {
+                    for ((w, &m), &v) in w.iter_mut().zip(m).zip(v) {
+                        let denom = v.sqrt() * c.inv_bc2_sqrt + c.eps;
+                        let upd = m / denom * c.step_size;
+                        let decayed = match c.decay {
+                            Some(k) => *w * k,
+                            None => *w,
+                        };
+                        *w = decayed - upd;
+                    }
+                });
+            Ok(())
+        }
+    }
+
+    /// One update of `w` with moments `m`, `v` and gradient `g`, all in place.
+    pub fn step(w: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, c: Consts) -> crate::Result<()> {
+        if w.dims() != m.dims() || w.dims() != v.dims() || w.dims() != g.dims() {
+            return Err(crate::Error::msg(format!(
+                "AdamW: parameter {:?}, moments {:?} / {:?}, gradient {:?}",
+                w.dims(),
+                m.dims(),
+                v.dims(),
+                g.dims()
+            )));
+        }
+        m.inplace_op2(g, &Moment1(c))?;
+        v.inplace_op2(g, &Moment2(c))?;
+        w.inplace_op3(m, v, &Update(c))?;
         Ok(())
     }
 }
@@ -225,6 +438,43 @@ mod tests {
     fn close(a: &Tensor, b: &Tensor, tol: f32) {
         let d = crate::test_util::max_abs_diff(a, b);
         assert!(d <= tol, "max |diff| {d} > {tol}");
+    }
+
+    #[test]
+    fn in_place_update_equals_the_tensor_ops() {
+        let mut rng = crate::util::rng::Rng::new(5);
+        let mut t = |n: usize, s: f64| {
+            let v: Vec<f32> = (0..n).map(|_| (rng.normal() * s) as f32).collect();
+            Tensor::from_vec(v, n, &Device::Cpu).unwrap()
+        };
+        let n = 3 * (1 << 15) + 17;
+        let w0 = t(n, 1.0);
+        let (mut w, mut m, mut v) = (w0.copy().unwrap(), t(n, 0.1), t(n, 0.01).abs().unwrap());
+        let (wi, mi, vi) = (w.copy().unwrap(), m.copy().unwrap(), v.copy().unwrap());
+        let p = AdamWParams {
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 1e-4,
+        };
+        for step in 1..=3 {
+            let g = t(n, 1.0);
+            let k = StepConsts {
+                p,
+                lr: 1e-3,
+                bc2_sqrt: (1.0 - p.beta2.powi(step)).sqrt(),
+                step_size: 1e-3 / (1.0 - p.beta1.powi(step)),
+            };
+            (w, m, v) = tensor_update(&w, &m, &v, &g, k).unwrap();
+            in_place::step(&wi, &mi, &vi, &g, k.rounded()).unwrap();
+        }
+        for (a, b) in [(&wi, &w), (&mi, &m), (&vi, &v)] {
+            assert_eq!(crate::test_util::max_abs_diff(a, b), 0.0);
+        }
+        assert!(
+            crate::test_util::max_abs_diff(&wi, &w0) > 1e-4,
+            "the update moved nothing"
+        );
     }
 
     #[test]
