@@ -204,11 +204,12 @@ fn tensor_update(
 /// those of the tensor path, in the same order (candle's `affine` is `x·mul + add` in f32), so
 /// both paths give the same bits.
 mod in_place {
-    use candle_core::{
-        backend::BackendStorage, CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor,
-    };
+    use crate::util::cpu::{f32_slice, f32_slice_mut};
+    use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor};
     use rayon::prelude::*;
 
+    /// The op's name in errors.
+    const OP: &str = "AdamW";
     /// Elements per parallel work item.
     const CHUNK: usize = 1 << 15;
 
@@ -233,26 +234,6 @@ mod in_place {
             && [w, m, v].iter().all(|t| t.is_contiguous())
     }
 
-    fn src<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
-        let (a, b) = l
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("AdamW: contiguous tensor expected".into()))?;
-        match s {
-            CpuStorage::F32(v) => Ok(&v[a..b]),
-            _ => candle_core::bail!("AdamW: f32 expected, got {:?}", s.dtype()),
-        }
-    }
-
-    fn dst<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
-        let (a, b) = l
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("AdamW: contiguous tensor expected".into()))?;
-        match s {
-            CpuStorage::F32(v) => Ok(&mut v[a..b]),
-            _ => candle_core::bail!("AdamW: f32 expected"),
-        }
-    }
-
     /// `m ← m + (g − m)·(1 − β1)`.
     struct Moment1(Consts);
     /// `v ← v·β2 + g²·(1 − β2)`.
@@ -271,7 +252,10 @@ mod in_place {
             g: &CpuStorage,
             gl: &Layout,
         ) -> candle_core::Result<()> {
-            let (m, g) = (dst(d, dl)?, src(g, gl)?);
+            let (m, g) = (
+                f32_slice_mut(d, dl, OP, "state")?,
+                f32_slice(g, gl, OP, "gradient")?,
+            );
             let c = self.0.one_minus_beta1;
             m.par_chunks_mut(CHUNK)
                 .zip(g.par_chunks(CHUNK))
@@ -293,7 +277,10 @@ mod in_place {
             g: &CpuStorage,
             gl: &Layout,
         ) -> candle_core::Result<()> {
-            let (v, g) = (dst(d, dl)?, src(g, gl)?);
+            let (v, g) = (
+                f32_slice_mut(d, dl, OP, "state")?,
+                f32_slice(g, gl, OP, "gradient")?,
+            );
             let Consts {
                 beta2,
                 one_minus_beta2,
@@ -323,7 +310,11 @@ mod in_place {
             v: &CpuStorage,
             vl: &Layout,
         ) -> candle_core::Result<()> {
-            let (w, m, v) = (dst(d, dl)?, src(m, ml)?, src(v, vl)?);
+            let (w, m, v) = (
+                f32_slice_mut(d, dl, OP, "state")?,
+                f32_slice(m, ml, OP, "m")?,
+                f32_slice(v, vl, OP, "v")?,
+            );
             let c = self.0;
             w.par_chunks_mut(CHUNK)
                 .zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK)))

@@ -1,8 +1,10 @@
-//! Infrastructure shared by every layer: allocator tuning ([`alloc`]), atomic file writes ([`fs`]), process measurements
+//! Infrastructure shared by every layer: allocator tuning ([`alloc`]), f32 access to CPU storage for
+//! custom kernels ([`cpu`]), atomic file writes ([`fs`]), process measurements
 //! ([`proc`]), the seeded random streams ([`rng`]), message helpers ([`text`]) and finiteness
 //! checks on model outputs ([`finite`]).
 
 pub mod alloc;
+pub mod cpu;
 pub mod finite;
 pub mod fs;
 pub mod proc;

@@ -20,11 +20,14 @@
 //! those keys is the same softmax and the same gradient.
 
 use super::activation::exp_sub_slice;
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, Layout, Shape, Tensor};
+use crate::util::cpu::f32_slice;
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::cell::RefCell;
 use std::sync::Mutex;
 
+/// The op's name in errors.
+const OP: &str = "fused attention";
 /// Query rows per work item.
 const QUERY_TILE: usize = 64;
 
@@ -108,22 +111,11 @@ unsafe fn mm(
     )
 }
 
-/// The f32 data of a contiguous CPU storage.
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let (a, b) = l.contiguous_offsets().ok_or_else(|| {
-        candle_core::Error::Msg(format!("fused attention: contiguous {what} expected"))
-    })?;
-    match s {
-        CpuStorage::F32(v) => Ok(&v[a..b]),
-        _ => candle_core::bail!("fused attention: f32 {what} expected, got {:?}", s.dtype()),
-    }
-}
-
 /// The f32 data of a contiguous CPU tensor.
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
     let (st, l) = t.storage_and_layout();
     match &*st {
-        candle_core::Storage::Cpu(s) => Ok(f(slice(s, l, "tensor")?)),
+        candle_core::Storage::Cpu(s) => Ok(f(f32_slice(s, l, OP, "tensor")?)),
         _ => candle_core::bail!("fused attention: CPU tensor expected"),
     }
 }
@@ -171,9 +163,9 @@ impl CustomOp3 for FlashAttention {
             );
         }
         let (qs, ks, vs) = (
-            slice(s1, l1, "q")?,
-            slice(s2, l2, "k")?,
-            slice(s3, l3, "v")?,
+            f32_slice(s1, l1, OP, "q")?,
+            f32_slice(s2, l2, OP, "k")?,
+            f32_slice(s3, l3, OP, "v")?,
         );
         let limit = self.limit.unwrap_or(s).min(s);
         let row = (h * hd) as isize;

@@ -11,9 +11,12 @@
 //! gradient before the rotation; `dw = Σ dz∘n`, `db = Σ dz` are summed over fixed row chunks in
 //! a fixed order, so the gradients are bitwise reproducible run to run.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use crate::util::cpu::{f32_slice, f32_vec};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+/// The op's name in errors.
+const OP: &str = "layer norm";
 /// Rows per parallel work item (and per partial sum of `dw`, `db`).
 const ROW_CHUNK: usize = 64;
 
@@ -47,27 +50,19 @@ pub struct NormRope {
     rot: Option<Rotation>,
 }
 
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let (a, b) = l.contiguous_offsets().ok_or_else(|| {
-        candle_core::Error::Msg(format!("layer norm: contiguous {what} expected"))
-    })?;
-    match s {
-        CpuStorage::F32(v) => Ok(&v[a..b]),
-        _ => candle_core::bail!("layer norm: f32 {what} expected, got {:?}", s.dtype()),
-    }
-}
-
-fn tensor_f32(t: &Tensor) -> candle_core::Result<Vec<f32>> {
-    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
-}
-
-/// (mean, 1/σ) of one row.
+/// (mean, 1/σ) of one row. A variance that overflows f32 gives 1/σ = NaN, so the row turns to
+/// NaN and the pipeline's finiteness checks name the stage (torch would return the bias:
+/// 1/σ = 0, silently).
 #[inline]
 fn moments(x: &[f32], eps: f32) -> (f32, f32) {
     let inv_n = 1.0 / x.len() as f32;
     let mean = x.iter().sum::<f32>() * inv_n;
     let var = x.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() * inv_n;
-    (mean, 1.0 / (var + eps).sqrt())
+    if var.is_finite() {
+        (mean, 1.0 / (var + eps).sqrt())
+    } else {
+        (mean, f32::NAN)
+    }
 }
 
 impl NormRope {
@@ -96,9 +91,9 @@ impl CustomOp3 for NormRope {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let d = self.width;
         let (x, w, bias) = (
-            slice(s1, l1, "input")?,
-            slice(s2, l2, "weight")?,
-            slice(s3, l3, "bias")?,
+            f32_slice(s1, l1, OP, "input")?,
+            f32_slice(s2, l2, OP, "weight")?,
+            f32_slice(s3, l3, OP, "bias")?,
         );
         if w.len() != d || bias.len() != d || !x.len().is_multiple_of(d) {
             candle_core::bail!(
@@ -143,8 +138,8 @@ impl CustomOp3 for NormRope {
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = self.width;
-        let (xs, ws) = (tensor_f32(x)?, tensor_f32(w)?);
-        let gs = tensor_f32(dy)?;
+        let (xs, ws) = (f32_vec(x)?, f32_vec(w)?);
+        let gs = f32_vec(dy)?;
         let mut dx = vec![0f32; xs.len()];
         let partials: Vec<(Vec<f64>, Vec<f64>)> = dx
             .par_chunks_mut(d * ROW_CHUNK)
@@ -237,8 +232,8 @@ pub fn rotation(
     (seq, heads): (usize, usize),
 ) -> candle_core::Result<Rotation> {
     Ok(Rotation {
-        cos: tensor_f32(&cos.narrow(0, 0, len)?)?,
-        sin: tensor_f32(&sin.narrow(0, 0, len)?)?,
+        cos: f32_vec(&cos.narrow(0, 0, len)?)?,
+        sin: f32_vec(&sin.narrow(0, 0, len)?)?,
         start,
         len,
         seq,
@@ -282,6 +277,22 @@ mod tests {
             );
             assert!(e <= 1e-6, "d{name} rel-L2 {e}");
         }
+    }
+
+    #[test]
+    fn an_overflowing_variance_is_nan_not_silent_zeros() {
+        let dev = Device::Cpu;
+        let x = Tensor::new(&[[1e30f32, -1e30, 3e29, 0.0], [1.0, 2.0, 3.0, 4.0]], &dev).unwrap();
+        let (w, b) = (
+            Tensor::ones(4, DType::F32, &dev).unwrap(),
+            Tensor::zeros(4, DType::F32, &dev).unwrap(),
+        );
+        let y = norm_rope(&x, &w, &b, 4, 1e-5, None)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        assert!(y[0].iter().all(|v| v.is_nan()), "{:?}", y[0]);
+        assert!(y[1].iter().all(|v| v.is_finite()), "{:?}", y[1]);
     }
 
     #[test]

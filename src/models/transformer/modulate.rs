@@ -11,10 +11,13 @@
 //! candle ops.
 
 use super::fused::fused_enabled;
+use crate::util::cpu::{f32_slice, f32_vec};
 use crate::Result;
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+/// The op's name in errors.
+const OP: &str = "modulate";
 /// Tokens per parallel work item (and per partial sum of the modulation gradients).
 const TOKEN_CHUNK: usize = 64;
 
@@ -66,20 +69,6 @@ impl GroupMod {
             _ => Ok(()),
         }
     }
-}
-
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let (a, b) = l
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg(format!("modulate: contiguous {what} expected")))?;
-    match s {
-        CpuStorage::F32(v) => Ok(&v[a..b]),
-        _ => candle_core::bail!("modulate: f32 {what} expected, got {:?}", s.dtype()),
-    }
-}
-
-fn to_vec(t: &Tensor) -> candle_core::Result<Vec<f32>> {
-    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
 }
 
 /// Which op: `x·(1 + p) + q` or `x + y·p` (p, q the group rows).
@@ -137,9 +126,9 @@ impl CustomOp3 for GroupOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let [_, n, d, g] = self.dims(l1.shape(), l2.shape(), l3.shape())?;
         let (u, v, w) = (
-            slice(s1, l1, "u")?,
-            slice(s2, l2, "v")?,
-            slice(s3, l3, "w")?,
+            f32_slice(s1, l1, OP, "u")?,
+            f32_slice(s2, l2, OP, "v")?,
+            f32_slice(s3, l3, OP, "w")?,
         );
         let mut out = vec![0f32; u.len()];
         out.par_chunks_mut(d)
@@ -175,10 +164,10 @@ impl CustomOp3 for GroupOp {
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let [b, n, d, g] = self.dims(u.shape(), v.shape(), w.shape())?;
-        let gs = to_vec(dy)?;
+        let gs = f32_vec(dy)?;
         // Modulate: dx = dy·(1 + scale), dshift = Σ dy, dscale = Σ dy·x.
         // GateAdd: dh = dy, da = dy·gate, dgate = Σ dy·a.
-        let (us, vs, ws) = (to_vec(u)?, to_vec(v)?, to_vec(w)?);
+        let (us, vs, ws) = (f32_vec(u)?, f32_vec(v)?, f32_vec(w)?);
         let (mods, other) = match self.kind {
             Kind::Modulate => (&ws, &us),
             Kind::GateAdd => (&ws, &vs),
@@ -295,7 +284,10 @@ impl candle_core::CustomOp2 for BiasAdd {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (y, bias) = (slice(s1, l1, "input")?, slice(s2, l2, "bias")?);
+        let (y, bias) = (
+            f32_slice(s1, l1, OP, "input")?,
+            f32_slice(s2, l2, OP, "bias")?,
+        );
         let d = bias.len();
         if l1.shape().dims().last() != Some(&d) {
             candle_core::bail!(
@@ -325,7 +317,7 @@ impl candle_core::CustomOp2 for BiasAdd {
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let d = bias.elem_count();
-        let gs = to_vec(dy)?;
+        let gs = f32_vec(dy)?;
         let partials: Vec<Vec<f64>> = gs
             .par_chunks(d * TOKEN_CHUNK)
             .map(|gc| {
