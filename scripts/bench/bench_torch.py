@@ -106,7 +106,12 @@ def bench_vae(args) -> int:
 
 
 def run_json(cmd: list, env: dict) -> list:
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        # Show the child's own error, not just CalledProcessError.
+        tail = "\n".join(proc.stderr.strip().splitlines()[-20:])
+        raise SystemExit(f"{' '.join(map(str, cmd))} failed (exit {proc.returncode}):\n{tail}")
+    out = proc.stdout
     return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
