@@ -12,7 +12,7 @@
 //! a fixed order, so the gradients are bitwise reproducible run to run.
 
 use crate::util::cpu::{f32_slice, f32_vec};
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
 /// The op's name in errors.
@@ -20,10 +20,11 @@ const OP: &str = "layer norm";
 /// Rows per parallel work item (and per partial sum of `dw`, `db`).
 const ROW_CHUNK: usize = 64;
 
-/// The RoPE rotation of the video rows: tables `[len, width]` row-major.
+/// The RoPE rotation of the video rows: the grid's cos/sin tables (f32, contiguous,
+/// `[≥ len, width]`), shared with `RopeTables` (no copy per call).
 pub struct Rotation {
-    pub cos: Vec<f32>,
-    pub sin: Vec<f32>,
+    pub cos: Tensor,
+    pub sin: Tensor,
     /// First video token and video token count (table row = token − start).
     pub start: usize,
     pub len: usize,
@@ -32,14 +33,45 @@ pub struct Rotation {
     pub heads: usize,
 }
 
-impl Rotation {
+/// A [`Rotation`] with its tables' f32 data in hand.
+struct Tables<'a> {
+    rot: &'a Rotation,
+    cos: &'a [f32],
+    sin: &'a [f32],
+}
+
+impl Tables<'_> {
     /// The (cos, sin) table rows of row `r`, if its token is a video token.
-    fn tables(&self, r: usize, width: usize) -> Option<(&[f32], &[f32])> {
-        let tok = (r / self.heads) % self.seq;
-        (tok >= self.start && tok < self.start + self.len).then(|| {
-            let at = (tok - self.start) * width;
+    fn rows(&self, r: usize, width: usize) -> Option<(&[f32], &[f32])> {
+        let rot = self.rot;
+        let tok = (r / rot.heads) % rot.seq;
+        (tok >= rot.start && tok < rot.start + rot.len).then(|| {
+            let at = (tok - rot.start) * width;
             (&self.cos[at..at + width], &self.sin[at..at + width])
         })
+    }
+}
+
+/// Runs `f` with the rotation's tables read in place (None without a rotation).
+fn with_tables<R>(
+    rot: Option<&Rotation>,
+    f: impl FnOnce(Option<&Tables>) -> R,
+) -> candle_core::Result<R> {
+    let Some(rot) = rot else {
+        return Ok(f(None));
+    };
+    let (cs, cl) = rot.cos.storage_and_layout();
+    let (ss, sl) = rot.sin.storage_and_layout();
+    match (&*cs, &*ss) {
+        (Storage::Cpu(c), Storage::Cpu(s)) => {
+            let t = Tables {
+                rot,
+                cos: f32_slice(c, cl, OP, "rope cos table")?,
+                sin: f32_slice(s, sl, OP, "rope sin table")?,
+            };
+            Ok(f(Some(&t)))
+        }
+        _ => candle_core::bail!("{OP}: rope tables on the CPU expected"),
     }
 }
 
@@ -104,28 +136,26 @@ impl CustomOp3 for NormRope {
             );
         }
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(d * ROW_CHUNK)
-            .zip(x.par_chunks(d * ROW_CHUNK))
-            .enumerate()
-            .for_each(|(c, (oc, xc))| {
-                for (i, (o, xr)) in oc.chunks_exact_mut(d).zip(xc.chunks_exact(d)).enumerate() {
-                    let (mean, rstd) = moments(xr, self.eps);
-                    for ((y, &v), (&g, &be)) in o.iter_mut().zip(xr).zip(w.iter().zip(bias)) {
-                        *y = (v - mean) * rstd * g + be;
-                    }
-                    if let Some((cos, sin)) = self
-                        .rot
-                        .as_ref()
-                        .and_then(|r| r.tables(c * ROW_CHUNK + i, d))
-                    {
-                        for j in (0..d).step_by(2) {
-                            let (a, b) = (o[j], o[j + 1]);
-                            o[j] = a * cos[j] + -b * sin[j];
-                            o[j + 1] = b * cos[j + 1] + a * sin[j + 1];
+        with_tables(self.rot.as_ref(), |tabs| {
+            out.par_chunks_mut(d * ROW_CHUNK)
+                .zip(x.par_chunks(d * ROW_CHUNK))
+                .enumerate()
+                .for_each(|(c, (oc, xc))| {
+                    for (i, (o, xr)) in oc.chunks_exact_mut(d).zip(xc.chunks_exact(d)).enumerate() {
+                        let (mean, rstd) = moments(xr, self.eps);
+                        for ((y, &v), (&g, &be)) in o.iter_mut().zip(xr).zip(w.iter().zip(bias)) {
+                            *y = (v - mean) * rstd * g + be;
+                        }
+                        if let Some((cos, sin)) = tabs.and_then(|t| t.rows(c * ROW_CHUNK + i, d)) {
+                            for j in (0..d).step_by(2) {
+                                let (a, b) = (o[j], o[j + 1]);
+                                o[j] = a * cos[j] + -b * sin[j];
+                                o[j + 1] = b * cos[j + 1] + a * sin[j + 1];
+                            }
                         }
                     }
-                }
-            });
+                })
+        })?;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -141,54 +171,51 @@ impl CustomOp3 for NormRope {
         let (xs, ws) = (f32_vec(x)?, f32_vec(w)?);
         let gs = f32_vec(dy)?;
         let mut dx = vec![0f32; xs.len()];
-        let partials: Vec<(Vec<f64>, Vec<f64>)> = dx
-            .par_chunks_mut(d * ROW_CHUNK)
-            .zip(
-                xs.par_chunks(d * ROW_CHUNK)
-                    .zip(gs.par_chunks(d * ROW_CHUNK)),
-            )
-            .enumerate()
-            .map(|(c, (dxc, (xc, gc)))| {
-                // f64 sums: the bias gradient of the QK norms nearly cancels over rows.
-                let (mut dw, mut db) = (vec![0f64; d], vec![0f64; d]);
-                let (mut dz, mut nrow) = (vec![0f32; d], vec![0f32; d]);
-                let rows = dxc
-                    .chunks_exact_mut(d)
-                    .zip(xc.chunks_exact(d).zip(gc.chunks_exact(d)));
-                for (i, (dxr, (xr, gr))) in rows.enumerate() {
-                    let (mean, rstd) = moments(xr, self.eps);
-                    dz.copy_from_slice(gr);
-                    if let Some((cos, sin)) = self
-                        .rot
-                        .as_ref()
-                        .and_then(|r| r.tables(c * ROW_CHUNK + i, d))
-                    {
-                        // The transpose of the forward's 2×2 rotation per pair.
-                        for j in (0..d).step_by(2) {
-                            let (ga, gb) = (gr[j], gr[j + 1]);
-                            dz[j] = ga * cos[j] + gb * sin[j + 1];
-                            dz[j + 1] = -ga * sin[j] + gb * cos[j + 1];
+        let partials: Vec<(Vec<f64>, Vec<f64>)> = with_tables(self.rot.as_ref(), |tabs| {
+            dx.par_chunks_mut(d * ROW_CHUNK)
+                .zip(
+                    xs.par_chunks(d * ROW_CHUNK)
+                        .zip(gs.par_chunks(d * ROW_CHUNK)),
+                )
+                .enumerate()
+                .map(|(c, (dxc, (xc, gc)))| {
+                    // f64 sums: the bias gradient of the QK norms nearly cancels over rows.
+                    let (mut dw, mut db) = (vec![0f64; d], vec![0f64; d]);
+                    let (mut dz, mut nrow) = (vec![0f32; d], vec![0f32; d]);
+                    let rows = dxc
+                        .chunks_exact_mut(d)
+                        .zip(xc.chunks_exact(d).zip(gc.chunks_exact(d)));
+                    for (i, (dxr, (xr, gr))) in rows.enumerate() {
+                        let (mean, rstd) = moments(xr, self.eps);
+                        dz.copy_from_slice(gr);
+                        if let Some((cos, sin)) = tabs.and_then(|t| t.rows(c * ROW_CHUNK + i, d)) {
+                            // The transpose of the forward's 2×2 rotation per pair.
+                            for j in (0..d).step_by(2) {
+                                let (ga, gb) = (gr[j], gr[j + 1]);
+                                dz[j] = ga * cos[j] + gb * sin[j + 1];
+                                dz[j + 1] = -ga * sin[j] + gb * cos[j + 1];
+                            }
+                        }
+                        let (mut mg, mut mgn) = (0f64, 0f64);
+                        for j in 0..d {
+                            let n = (xr[j] - mean) * rstd;
+                            nrow[j] = n;
+                            dw[j] += f64::from(dz[j] * n);
+                            db[j] += f64::from(dz[j]);
+                            let g = dz[j] * ws[j];
+                            dz[j] = g;
+                            mg += f64::from(g);
+                            mgn += f64::from(g * n);
+                        }
+                        let (mg, mgn) = ((mg / d as f64) as f32, (mgn / d as f64) as f32);
+                        for j in 0..d {
+                            dxr[j] = rstd * (dz[j] - mg - nrow[j] * mgn);
                         }
                     }
-                    let (mut mg, mut mgn) = (0f64, 0f64);
-                    for j in 0..d {
-                        let n = (xr[j] - mean) * rstd;
-                        nrow[j] = n;
-                        dw[j] += f64::from(dz[j] * n);
-                        db[j] += f64::from(dz[j]);
-                        let g = dz[j] * ws[j];
-                        dz[j] = g;
-                        mg += f64::from(g);
-                        mgn += f64::from(g * n);
-                    }
-                    let (mg, mgn) = ((mg / d as f64) as f32, (mgn / d as f64) as f32);
-                    for j in 0..d {
-                        dxr[j] = rstd * (dz[j] - mg - nrow[j] * mgn);
-                    }
-                }
-                (dw, db)
-            })
-            .collect();
+                    (dw, db)
+                })
+                .collect()
+        })?;
         let (mut dw, mut db) = (vec![0f64; d], vec![0f64; d]);
         for (pw, pb) in &partials {
             dw.iter_mut().zip(pw).for_each(|(a, b)| *a += b);
@@ -224,16 +251,18 @@ pub fn norm_rope(
     f(x)?.apply_op3(&f(weight)?, &f(bias)?, NormRope::new(width, eps, rot))
 }
 
-/// The [`Rotation`] of rows of `heads` per token for tables `cos`/`sin` `[≥ len, width]`.
+/// The [`Rotation`] of rows of `heads` per token for tables `cos`/`sin` `[≥ len, width]` (f32
+/// contiguous tables, as `RopeTables` holds them, are shared, not copied).
 pub fn rotation(
     cos: &Tensor,
     sin: &Tensor,
     (start, len): (usize, usize),
     (seq, heads): (usize, usize),
 ) -> candle_core::Result<Rotation> {
+    let f = |t: &Tensor| t.to_dtype(DType::F32)?.contiguous();
     Ok(Rotation {
-        cos: f32_vec(&cos.narrow(0, 0, len)?)?,
-        sin: f32_vec(&sin.narrow(0, 0, len)?)?,
+        cos: f(cos)?,
+        sin: f(sin)?,
         start,
         len,
         seq,
