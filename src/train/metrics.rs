@@ -2,7 +2,8 @@
 //! validation (`"kind": "val"`), appended and flushed as they come; a resumed run first drops
 //! the lines past the checkpoint it resumes from, so the file always describes one history.
 //! Non-finite values are written as the strings `"NaN"`, `"inf"`, `"-inf"` (JSON has no such
-//! numbers) and read back as themselves; `null` (older files) reads as NaN.
+//! numbers) and read back as themselves; `null` (older files) reads as NaN. Also the loops' shared
+//! progress bar.
 
 use super::step::StepStats;
 use super::tensorboard::{EventWriter, TB_DIR};
@@ -317,6 +318,23 @@ pub fn read_records<T: DeserializeOwned, V: DeserializeOwned>(
         }
     }
     Ok((t, v))
+}
+
+/// The training loops' progress bar (hidden when `show` is false), at step `pos` of `len`.
+pub fn progress_bar(show: bool, len: usize, pos: usize) -> indicatif::ProgressBar {
+    let bar = if show {
+        indicatif::ProgressBar::new(len as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_position(pos as u64);
+    bar
 }
 
 #[cfg(test)]

@@ -28,7 +28,7 @@ use super::dist::{GradReducer, Shard};
 use super::engine::{mean_f64, scalar, Engine};
 use super::eval::Validation;
 use super::latent_source::{self, ComponentDirs};
-use super::metrics::{Interval, MetricsLog, ValRecord};
+use super::metrics::{progress_bar, Interval, MetricsLog, ValRecord};
 use super::optim::{AdamW, AdamWParams};
 use super::params::TrainParams;
 use super::plot::write_run_plot;
@@ -170,22 +170,6 @@ fn report_latent_scale(engine: &Engine, data: &mut Datasets) -> Result<()> {
         engine.r.config.vae.scaling_factor
     );
     Ok(())
-}
-
-fn progress_bar(show: bool, len: usize, pos: usize) -> indicatif::ProgressBar {
-    let bar = if show {
-        indicatif::ProgressBar::new(len as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
-        )
-        .expect("valid template"),
-    );
-    bar.set_position(pos as u64);
-    bar
 }
 
 /// Runs (or resumes) a training run in this process alone.

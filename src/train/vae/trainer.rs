@@ -15,7 +15,7 @@ use super::plot::{write_vae_plots, VaeTrainRecord};
 use crate::train::checkpoint::{latest, remove_stale_temps, FaultHook, OPTIMIZER_FILE};
 use crate::train::datasets::Datasets;
 use crate::train::engine::scalar;
-use crate::train::metrics::{Interval, MetricsLog};
+use crate::train::metrics::{progress_bar, Interval, MetricsLog};
 use crate::train::optim::{AdamW, AdamWParams};
 use crate::train::seed::{self, mix};
 use crate::train::source::OnTheFly;
@@ -86,22 +86,6 @@ fn open_run(
     let r = VaeTrainConfig::from_json_str(&text, &dir.display().to_string(), overrides)?;
     tracing::info!("resuming {} at step {}", dir.display(), st.step);
     Ok((r, Some((dir, st))))
-}
-
-fn progress_bar(show: bool, len: usize, pos: usize) -> indicatif::ProgressBar {
-    let bar = if show {
-        indicatif::ProgressBar::new(len as u64)
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
-        )
-        .expect("valid template"),
-    );
-    bar.set_position(pos as u64);
-    bar
 }
 
 /// A batch of training clips `[B, 3, T, H, W]`: stream samples `first .. first + n`.
