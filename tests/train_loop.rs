@@ -274,7 +274,7 @@ fn refusals_are_clear() {
     );
 }
 
-/// Preprocesses the fixture windows with the tiny bundle (as tests/data_preprocess.rs) into `out`.
+/// Preprocesses the fixture windows with the demo recipe's components into `out`.
 fn preprocess(out: &Path) {
     use videovla::data::preprocess::{run, PreprocessConfig, PreprocessDataset, RunOptions};
     let data = root().join("tests/fixtures/rlds");
@@ -292,10 +292,12 @@ fn preprocess(out: &Path) {
             },
         ],
         registry: None,
-        bundle: root().join("assets/tiny-videovla"),
+        // The demo recipe's VAE and T5 (the trained bundle holds both); the fixtures' robots'
+        // statistics come from the layout bundle, as the recipe of `cached_sets` says.
+        bundle: root().join("assets/metaworld-demo"),
         window: None,
         start_stride: 7,
-        norm_stats: None,
+        norm_stats: Some(root().join("assets/tiny-videovla/norm_stats.json")),
         output: out.to_path_buf(),
         shard_size: 3,
         text_shard_size: 2,

@@ -53,7 +53,7 @@ TASKS: dict[str, tuple[str, list[str]]] = {
 DEFAULT_TASKS = list(TASKS)
 
 # Fixed camera: `corner3` of Meta-World's xyz_base.xml sees the whole table and every task's
-# objects at 96 px (96x96: ~2.7 KB per JPEG frame at quality 80, so ~80 episodes fit in 10 MB). Meta-World's corner cameras are rolled by 180 degrees (the scene comes out
+# objects at 96 px (96x96: ~2.7 KB per JPEG frame at quality 80, so ~200 episodes fit in 25 MB). Meta-World's corner cameras are rolled by 180 degrees (the scene comes out
 # upside down through gymnasium's renderer, which already undoes OpenGL's bottom-up rows), so
 # frames are rotated by 180 degrees (`[::-1, ::-1]`), which keeps them a physical camera view
 # (a vertical flip alone would mirror the scene).
@@ -70,7 +70,7 @@ MT1_TASKS = 50
 
 # Env step = frame_skip 5 x timestep 2.5 ms = 12.5 ms -> 80 Hz simulation control (checked at run
 # time). One videovla step applies its action for ACTION_REPEAT env steps (frame skip), so the
-# dataset and the policy run at CONTROL_HZ = 40 Hz: half the frames to store (the 10 MB budget) and
+# dataset and the policy run at CONTROL_HZ = 40 Hz: half the frames to store (the data budget) and
 # twice the motion per frame; Meta-World's experts succeed as well at 40 Hz (see the README).
 ENV_HZ = 80.0
 ACTION_REPEAT = 2

@@ -267,8 +267,8 @@ def parse():
     def rec_opts(p):
         p.add_argument("--raw", required=True, help="folder for the recorded frames/episodes (replaced)")
         p.add_argument("--tasks", nargs="+", default=None, help="Meta-World v3 task names (default: all four)")
-        p.add_argument("--train-episodes", type=int, default=16, help="successful episodes per task for `train`")
-        p.add_argument("--val-episodes", type=int, default=4, help="successful episodes per task held out (`val`)")
+        p.add_argument("--train-episodes", type=int, default=44, help="successful episodes per task for `train`")
+        p.add_argument("--val-episodes", type=int, default=6, help="successful episodes per task held out (`val`)")
         p.add_argument("--size", type=int, default=None, help="frame size in pixels (square; default 96)")
         p.add_argument("--jpeg-quality", type=int, default=80, help="JPEG quality of the stored frames")
         p.add_argument("--post-success", type=int, default=5, help="steps recorded after the first success")

@@ -61,6 +61,8 @@ class ServerPolicy:
         else:
             self.url = f"http://{args.host}:{args.port}/act"
         self.latencies_ms: list[float] = []
+        # The server's agreement confidence per request (present when it runs with --samples N > 1).
+        self.confidences: list[float] = []
 
     def close(self):
         # openpi-client has no close(); closing its connection ends the session with a close frame.
@@ -76,6 +78,7 @@ class ServerPolicy:
                 obs["unnorm_key"] = self.args.unnorm_key
             reply = self.client.infer(obs)
             actions = np.asarray(reply["actions"], np.float32)
+            conf = reply.get("confidence")
         else:
             from PIL import Image
 
@@ -87,8 +90,12 @@ class ServerPolicy:
             req = urllib.request.Request(self.url, data=json.dumps(body).encode(),
                                          headers={"Content-Type": "application/json"})
             with urllib.request.urlopen(req, timeout=600) as r:
-                actions = np.asarray(json.loads(r.read())["actions"], np.float32)
+                reply = json.loads(r.read())
+            actions = np.asarray(reply["actions"], np.float32)
+            conf = reply.get("confidence")
         self.latencies_ms.append((time.perf_counter() - t0) * 1e3)
+        if isinstance(conf, dict) and conf.get("confidence") is not None:
+            self.confidences.append(float(conf["confidence"]))
         if actions.ndim != 2 or actions.shape[1] != C.ACTION_DIM:
             raise RuntimeError(f"server returned actions of shape {actions.shape}, expected [K, {C.ACTION_DIM}]")
         return actions
@@ -103,6 +110,8 @@ def run_episode(env, mt1, task, placement, policy, args, ep_seed, mean_action=No
     rng = np.random.default_rng(ep_seed) if args.policy == "random" else None
     queue: list[np.ndarray] = []
     requests = 0
+    if policy is not None:
+        policy.confidences.clear()
     for t in range(args.max_steps):
         frame = C.render(env)
         frames.append(frame)
@@ -139,8 +148,28 @@ def videovla(args, *cmd) -> str:
     return proc.stdout
 
 
-def imagine(args, out: pathlib.Path, name: str, obs_png: pathlib.Path, instr: str, executed: pathlib.Path, seed: int):
-    """The imagined future from an episode's first frame, and its motion similarity to the rollout."""
+def imagined_psnr(frames_dir: pathlib.Path, executed_frames) -> float | None:
+    """PSNR (dB, 8-bit) of the imagined frames 1.. against the executed rollout's frames at the same
+    control steps, the rollout resized (area) to the imagined size; frame 0 is the shared start and
+    is left out. None when the rollout ended before the second frame."""
+    imagined = sorted(frames_dir.glob("*.png"))
+    n = min(len(imagined), len(executed_frames))
+    if n < 2:
+        return None
+    se, count = 0.0, 0
+    for k in range(1, n):
+        a = np.asarray(Image.open(imagined[k]).convert("RGB"), np.float64)
+        b = Image.fromarray(executed_frames[k]).resize((a.shape[1], a.shape[0]), Image.BOX)
+        se += float(((a - np.asarray(b, np.float64)) ** 2).sum())
+        count += a.size
+    mse = se / count
+    return float("inf") if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
+
+
+def imagine(args, out: pathlib.Path, name: str, obs_png: pathlib.Path, instr: str, executed: pathlib.Path, seed: int,
+            executed_frames):
+    """The imagined future from an episode's first frame, its motion similarity to the rollout and its
+    PSNR against the executed frames."""
     work = out / "imagined" / name
     cmd = ["imagine", "--checkpoint", args.imagine_checkpoint, "--image", str(obs_png), "--instruction", instr,
            "-o", str(work), "--seed", str(seed)]
@@ -149,11 +178,12 @@ def imagine(args, out: pathlib.Path, name: str, obs_png: pathlib.Path, instr: st
     videovla(args, *cmd)
     mp4 = out / "imagined" / f"{name}.mp4"
     shutil.move(str(work / "imagined.mp4"), mp4)
+    psnr = imagined_psnr(work / "frames", executed_frames)
     shutil.rmtree(work, ignore_errors=True)
     sim = json.loads(videovla(args, "motion-similarity", "--imagined", str(mp4), "--executed", str(executed),
                               "--json"))
     # null when neither video has moving foreground tracks.
-    return mp4, (None if sim.get("similarity") is None else float(sim["similarity"]))
+    return mp4, (None if sim.get("similarity") is None else float(sim["similarity"])), psnr
 
 
 def save_mp4(path: pathlib.Path, frames, fps: float, scale: int):
@@ -232,6 +262,10 @@ def main():
                 env, mt1, task, e, policy, args, ep_seed=args.seed * 1_000_003 + e * 1000, mean_action=mean_action)
             ep = {"placement": e, "success": ok, "success_step": sstep, "steps": steps, "instruction": instr,
                   "mean_abs_action": np.abs(np.stack(acts)).mean(0).round(4).tolist()}
+            if policy is not None and policy.confidences:
+                # The first request sees the episode's start; the mean covers the whole rollout.
+                ep["confidence_first"] = policy.confidences[0]
+                ep["confidence_mean"] = float(np.mean(policy.confidences))
             if e < args.videos_per_task:
                 name = f"{task}_ep{e:02d}"
                 video = out / "videos" / f"{name}_{'success' if ok else 'fail'}.mp4"
@@ -240,8 +274,9 @@ def main():
                 Image.fromarray(frames[0]).save(obs_png)
                 ep.update(video=str(video.relative_to(out)), observation=str(obs_png.relative_to(out)))
                 if args.imagine_checkpoint:
-                    mp4, sim = imagine(args, out, name, obs_png, instr, video, args.seed * 1_000_003 + e * 1000)
-                    ep.update(imagined=str(mp4.relative_to(out)), motion_similarity=sim)
+                    mp4, sim, psnr = imagine(args, out, name, obs_png, instr, video, args.seed * 1_000_003 + e * 1000,
+                                             frames)
+                    ep.update(imagined=str(mp4.relative_to(out)), motion_similarity=sim, imagined_psnr=psnr)
             eps.append(ep)
             print(f"  {task} ep {e}: {'success' if ok else 'fail'} after {steps} steps", flush=True)
         env.close()

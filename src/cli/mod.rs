@@ -16,6 +16,7 @@ mod component_vae;
 mod config;
 mod convert;
 mod encode_text;
+mod export;
 mod imagine;
 mod inspect;
 mod measure;
@@ -93,6 +94,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Train or fine-tune the CogVideoX VAE on dataset clips (recipe: demo-vae); resumable.
     TrainVae(train_vae::TrainVaeArgs),
+    /// Make a training checkpoint a self-contained bundle (weights, norm stats, VAE, T5, tokenizer).
+    Export(export::ExportArgs),
     /// Fold LoRA adapters into the base weights: W' = W + (alpha/r)·B·A; writes a plain checkpoint.
     MergeLora(merge_lora::MergeLoraArgs),
     /// Imagination-execution motion similarity of two videos (tracked foreground trajectories,
@@ -148,6 +151,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Serve(a) => serve::run(&cli.global, a),
         Command::Train(a) => train::run(&cli.global, a),
         Command::TrainVae(a) => train_vae::run(&cli.global, a),
+        Command::Export(a) => export::run(&cli.global, a),
         Command::MergeLora(a) => merge_lora::run(&cli.global, a),
         Command::MotionSimilarity(a) => motion_similarity::run(&cli.global, a),
         Command::HelpDev => {

@@ -118,7 +118,7 @@ pub fn read_lora_file(
 }
 
 /// A run directory (`latest` -> `step-N`) resolves to its latest step; anything else is used as is.
-fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+pub(crate) fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
     if path.join(CONFIG_FILE).is_file() {
         return Ok(path.to_path_buf());
     }

@@ -15,6 +15,7 @@ pub mod datasets;
 pub mod dist;
 pub mod engine;
 pub mod eval;
+pub mod export;
 pub mod latent_source;
 pub mod lr;
 pub mod merge;

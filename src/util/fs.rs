@@ -61,6 +61,31 @@ pub fn write_safetensors<K: AsRef<str> + Ord + std::fmt::Display>(
     })
 }
 
+/// Copies the directory tree `from` into `to` (created), fsyncing every copied file; symlinks
+/// are followed, so the copy holds the files themselves.
+pub fn copy_dir_synced(from: &Path, to: &Path) -> Result<u64> {
+    std::fs::create_dir_all(to).map_err(|e| Error::io(to, e))?;
+    let mut bytes = 0;
+    for entry in std::fs::read_dir(from).map_err(|e| Error::io(from, e))? {
+        let entry = entry.map_err(|e| Error::io(from, e))?;
+        let (src, dst) = (entry.path(), to.join(entry.file_name()));
+        if src.is_dir() {
+            bytes += copy_dir_synced(&src, &dst)?;
+        } else {
+            bytes += copy_file_synced(&src, &dst)?;
+        }
+    }
+    sync_dir(to);
+    Ok(bytes)
+}
+
+/// Copies one file and fsyncs the copy; returns the bytes copied.
+pub fn copy_file_synced(from: &Path, to: &Path) -> Result<u64> {
+    let n = std::fs::copy(from, to).map_err(|e| Error::io(from, e))?;
+    sync_file(to)?;
+    Ok(n)
+}
+
 /// Flushes a written file to disk.
 pub fn sync_file(path: &Path) -> Result<()> {
     std::fs::File::open(path)
