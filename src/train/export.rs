@@ -50,23 +50,7 @@ pub fn export_bundle(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportSu
             return Err(Error::checkpoint(dst, "output is the checkpoint itself"));
         }
     }
-    let parent = match dst.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
-    let name = dst
-        .file_name()
-        .ok_or_else(|| Error::checkpoint(dst, "output must name a directory"))?;
-    let tmp = parent.join(format!(
-        ".tmp-export-{}-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let (parent, tmp) = crate::util::fs::staging_dir_beside(dst, "export")?;
     let mut summary = ExportSummary {
         source: src.clone(),
         output: dst.to_path_buf(),

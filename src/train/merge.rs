@@ -205,23 +205,7 @@ pub fn merge_lora_checkpoint(
         }
         std::fs::remove_dir_all(dst).map_err(|e| Error::io(dst, e))?;
     }
-    let parent = match dst.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
-    let name = dst
-        .file_name()
-        .ok_or_else(|| Error::checkpoint(dst, "output must name a directory"))?;
-    let tmp = parent.join(format!(
-        ".tmp-merge-{}-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let (parent, tmp) = crate::util::fs::staging_dir_beside(dst, "merge")?;
     let write = || -> Result<()> {
         let model = tmp.join(MERGED_MODEL_FILE);
         crate::util::fs::write_safetensors(&model, &tensors)?;

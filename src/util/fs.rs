@@ -61,6 +61,29 @@ pub fn write_safetensors<K: AsRef<str> + Ord + std::fmt::Display>(
     })
 }
 
+/// A fresh, empty staging directory beside the output directory `dst` (`.tmp-<tag>-<dst name>-<pid>`),
+/// for writing a directory whole and renaming it into place; returns `(dst's parent, staging dir)`.
+pub fn staging_dir_beside(dst: &Path, tag: &str) -> Result<(PathBuf, PathBuf)> {
+    let parent = match dst.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
+    let name = dst
+        .file_name()
+        .ok_or_else(|| Error::checkpoint(dst, "output must name a directory"))?;
+    let tmp = parent.join(format!(
+        ".tmp-{tag}-{}-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    Ok((parent, tmp))
+}
+
 /// Copies the directory tree `from` into `to` (created), fsyncing every copied file; symlinks
 /// are followed, so the copy holds the files themselves.
 pub fn copy_dir_synced(from: &Path, to: &Path) -> Result<u64> {
