@@ -8,6 +8,8 @@ use clap::Parser;
 fn main() -> std::process::ExitCode {
     // Before any tensor exists: freed activation buffers are reused, not unmapped.
     videovla::util::alloc::tune_for_tensors();
+    // Before any thread exists: candle re-derives its thread count per op otherwise.
+    videovla::util::threads::pin_worker_count();
     let args = cli::Cli::parse();
     cli::init_logging(&args.global);
     match cli::run(args) {

@@ -10,6 +10,7 @@
 
 use super::config::TrainConfig;
 use super::metrics::Interval;
+use crate::bundle::CONFIG_FILE;
 use crate::util::fs::{sync_dir, sync_file, write_atomic, write_atomic_with, write_safetensors};
 use crate::{Error, Result};
 use candle_core::{DType, Tensor};
@@ -114,7 +115,7 @@ pub fn save(
         write_files(
             tmp,
             &[
-                (crate::bundle::CONFIG_FILE, d.config_json.clone()),
+                (CONFIG_FILE, d.config_json.clone()),
                 (crate::bundle::NORM_STATS_FILE, stats + "\n"),
                 (STATE_FILE, state + "\n"),
             ],
@@ -217,6 +218,29 @@ pub fn remove_stale_temps(run_dir: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Config fields naming a component a checkpoint was trained with (`section`, `key`), and the
+/// directory or file name its copy takes in an exported bundle. Paths in them may be relative
+/// to the checkpoint directory.
+pub const COMPONENT_SOURCES: &[(&str, &str, &str)] = &[
+    ("vae", "source", "vae"),
+    ("text", "source", "text_encoder"),
+    ("text", "tokenizer", "tokenizer"),
+];
+
+/// A checkpoint directory as given, or a run directory's latest step (`latest` -> `step-N`).
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+    if path.join(CONFIG_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    match latest(path)? {
+        Some(p) if p.join(CONFIG_FILE).is_file() => Ok(p),
+        _ => Err(Error::checkpoint(
+            path,
+            format!("not a videovla checkpoint directory (no {CONFIG_FILE}, no `latest` step)"),
+        )),
+    }
 }
 
 /// The checkpoint `RUN_DIR/latest` names (None if there is none yet).

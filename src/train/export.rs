@@ -5,18 +5,12 @@
 //! state stay behind. Written to a temporary directory beside the output, fsynced, then renamed.
 
 use crate::bundle::{CONFIG_FILE, NORM_STATS_FILE};
-use crate::train::merge::resolve_checkpoint;
+use crate::train::checkpoint::{resolve_checkpoint, COMPONENT_SOURCES};
 use crate::util::fs::{copy_dir_synced, copy_file_synced, sync_dir, sync_file};
 use crate::{Error, Result};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-/// Config fields naming a component, and the name its copy takes in the bundle.
-const COMPONENTS: &[(&str, &str, &str)] = &[
-    ("vae", "source", "vae"),
-    ("text", "source", "text_encoder"),
-    ("text", "tokenizer", "tokenizer"),
-];
 /// Weight-shard indexes copied beside the shards they list.
 const INDEX_FILES: &[&str] = &["model.safetensors.index.json"];
 
@@ -59,7 +53,7 @@ pub fn export_bundle(src: &Path, dst: &Path, overwrite: bool) -> Result<ExportSu
         bytes: 0,
     };
     let mut write = |s: &mut ExportSummary| -> Result<()> {
-        for (sec, key, target) in COMPONENTS {
+        for (sec, key, target) in COMPONENT_SOURCES {
             let field = format!("{sec}.{key}");
             let Some(Value::String(source)) = doc.get(*sec).and_then(|v| v.get(*key)).cloned()
             else {
@@ -146,7 +140,7 @@ mod tests {
     fn checkpoint_like_training(dir: &Path) {
         std::fs::create_dir_all(dir).unwrap();
         let mut doc: Value = crate::error::read_json(&tiny().join(CONFIG_FILE)).unwrap();
-        for (sec, key, _) in COMPONENTS {
+        for (sec, key, _) in COMPONENT_SOURCES {
             let rel = doc[*sec][*key].as_str().unwrap().to_string();
             let abs = std::fs::canonicalize(tiny().join(rel)).unwrap();
             doc[*sec][*key] = Value::from(abs.to_string_lossy().into_owned());

@@ -8,6 +8,7 @@ use crate::models::transformer::lora::{
     is_lora_key, merge_into, strip_lora_file_prefix, LoraConfig, LORA_A_SUFFIX, LORA_TARGETS,
 };
 use crate::models::transformer::TransformerConfig;
+use crate::train::checkpoint::{resolve_checkpoint, COMPONENT_SOURCES};
 use crate::util::fs::sync_file;
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
@@ -17,9 +18,6 @@ use std::path::{Path, PathBuf};
 
 /// Weights file of the merged checkpoint.
 pub const MERGED_MODEL_FILE: &str = "model.safetensors";
-/// Config keys holding component locations that may be relative to the checkpoint directory.
-const SOURCE_KEYS: &[(&str, &str)] =
-    &[("vae", "source"), ("text", "source"), ("text", "tokenizer")];
 
 /// What [`merge_lora_checkpoint`] did.
 #[derive(Debug, Clone)]
@@ -117,20 +115,6 @@ pub fn read_lora_file(
     Ok((cfg, out))
 }
 
-/// A run directory (`latest` -> `step-N`) resolves to its latest step; anything else is used as is.
-pub(crate) fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
-    if path.join(CONFIG_FILE).is_file() {
-        return Ok(path.to_path_buf());
-    }
-    match crate::train::checkpoint::latest(path)? {
-        Some(p) if p.join(CONFIG_FILE).is_file() => Ok(p),
-        _ => Err(Error::checkpoint(
-            path,
-            format!("not a videovla checkpoint directory (no {CONFIG_FILE}, no `latest` step)"),
-        )),
-    }
-}
-
 /// The transformer part of a checkpoint's config.json: `model` of a videovla config, or the
 /// whole document for a bare transformer config.
 fn model_section(doc: &mut Value) -> &mut Value {
@@ -185,7 +169,7 @@ pub fn merge_lora_checkpoint(
     if let Some(m) = model_section(&mut doc).as_object_mut() {
         m.remove("lora");
     }
-    for (sec, key) in SOURCE_KEYS {
+    for (sec, key, _) in COMPONENT_SOURCES {
         if let Some(Value::String(s)) = doc.get(*sec).and_then(|v| v.get(*key)) {
             let p = Path::new(s);
             if p.is_relative() && src.join(p).exists() {

@@ -289,12 +289,27 @@ impl CpuFrameConv {
                     for kx in 0..self.kw {
                         let src = &col[r * p..(r + 1) * p];
                         r += 1;
+                        let dx = kx as isize - pad;
+                        // As im2col: the output columns whose input column is inside the row.
+                        let lo = (-dx).clamp(0, wo as isize) as usize;
+                        let hi = (w as isize - dx).clamp(0, wo as isize) as usize;
                         for (oy, srow) in src.chunks_exact(wo).enumerate() {
                             let iy = (oy * s) as isize + ky as isize - pad;
                             if iy < 0 || iy >= h as isize {
                                 continue;
                             }
                             let row = &mut plane[iy as usize * w..][..w];
+                            if s == 1 {
+                                if hi > lo {
+                                    let a = (lo as isize + dx) as usize;
+                                    for (d, &g) in
+                                        row[a..a + (hi - lo)].iter_mut().zip(&srow[lo..hi])
+                                    {
+                                        *d += g;
+                                    }
+                                }
+                                continue;
+                            }
                             for (ox, &g) in srow.iter().enumerate() {
                                 let ix = (ox * s) as isize + kx as isize - pad;
                                 if ix >= 0 && ix < w as isize {
@@ -309,8 +324,9 @@ impl CpuFrameConv {
     }
 }
 
-/// Runs `f(task, scratch)` for every task index on the worker threads (candle's thread count),
-/// each thread with its own zeroed scratch buffer of `scratch_len` floats.
+/// Runs `f(task, scratch)` for every task index on rayon's worker pool (candle's thread count),
+/// each worker with its own zeroed scratch buffer of `scratch_len` floats. The pool's threads
+/// persist: spawning OS threads per call cost ~1000 thread starts per second in VAE training.
 pub(crate) fn par_tasks(n_tasks: usize, scratch_len: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     let threads = candle_core::utils::get_num_threads().clamp(1, n_tasks.max(1));
     let next = AtomicUsize::new(0);
@@ -327,9 +343,9 @@ pub(crate) fn par_tasks(n_tasks: usize, scratch_len: usize, f: impl Fn(usize, &m
     if threads == 1 {
         work();
     } else {
-        std::thread::scope(|s| {
+        rayon::scope(|s| {
             for _ in 0..threads {
-                s.spawn(work);
+                s.spawn(|_| work());
             }
         });
     }

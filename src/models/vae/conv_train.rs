@@ -1,22 +1,29 @@
 //! The differentiable twin of `conv.rs`'s fused frame convolution, for training on the CPU:
 //! a candle custom op whose forward is the same im2col + GEMM kernel and whose backward is
-//! `∂W = Σ_frames ∂Y · colᵀ` and `∂X = col2im(Wᵀ · ∂Y)`. candle's own CPU path (conv2d +
-//! conv_transpose2d in its backward) made one demo VAE step take ~25 s; this one is the same
-//! arithmetic as `torch.nn.functional.conv3d`'s backward, without bias (added by candle ops).
+//! `∂W = Σ_frames ∂Y · colᵀ`, `∂X = col2im(Wᵀ · ∂Y)` and `∂b = Σ ∂Y`. candle's own CPU path
+//! (conv2d + conv_transpose2d in its backward) made one demo VAE step take ~25 s; this one is the
+//! same arithmetic as `torch.nn.functional.conv3d`'s backward. The bias is inside the op: as a
+//! candle broadcast-add its gradient went through candle's single-threaded strided sum.
 
 use super::conv::{par_tasks, CpuFrameConv, SendPtr};
-use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Shape, Tensor};
+use crate::util::cpu::f32_slice;
+use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
 
 /// `[B, T_in, C, H, W]` (frame-major, time already padded) conv `[C_out, C, k_t, k_h, k_w]`
-/// -> `[B, T_in - k_t + 1, C_out, H_out, W_out]`, recorded for backprop. CPU f32 only.
+/// plus bias `[C_out]` -> `[B, T_in - k_t + 1, C_out, H_out, W_out]`, recorded for backprop.
+/// CPU f32 only.
 pub fn frame_conv_train(
     x: &Tensor,
     w: &Tensor,
+    bias: &Tensor,
     stride: usize,
     pad: usize,
 ) -> candle_core::Result<Tensor> {
-    x.contiguous()?
-        .apply_op2(&w.contiguous()?, FrameConvOp { stride, pad })
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &bias.contiguous()?,
+        FrameConvOp { stride, pad },
+    )
 }
 
 struct FrameConvOp {
@@ -24,26 +31,19 @@ struct FrameConvOp {
     pad: usize,
 }
 
-fn cpu_tensor(s: &CpuStorage, l: &Layout) -> candle_core::Result<Tensor> {
-    let data = match s {
-        CpuStorage::F32(v) => v,
-        _ => candle_core::bail!("frame conv (train): f32 expected"),
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("frame conv (train): contiguous input expected")
-    };
-    Tensor::from_slice(&data[a..b], l.shape(), &Device::Cpu)
+fn cpu_tensor(s: &CpuStorage, l: &Layout, what: &str) -> candle_core::Result<Tensor> {
+    let data = f32_slice(s, l, "frame conv (train)", what)?;
+    Tensor::from_slice(data, l.shape(), &Device::Cpu)
 }
 
 impl FrameConvOp {
-    fn kernel(&self, w: &Tensor) -> candle_core::Result<CpuFrameConv> {
-        let bias = Tensor::zeros(w.dim(0)?, DType::F32, &Device::Cpu)?;
-        CpuFrameConv::new(w, &bias, self.stride, self.pad)?
+    fn kernel(&self, w: &Tensor, bias: &Tensor) -> candle_core::Result<CpuFrameConv> {
+        CpuFrameConv::new(w, bias, self.stride, self.pad)?
             .ok_or_else(|| candle_core::Error::Msg("frame conv (train): CPU f32 weights".into()))
     }
 }
 
-impl CustomOp2 for FrameConvOp {
+impl CustomOp3 for FrameConvOp {
     fn name(&self) -> &'static str {
         "vae-frame-conv"
     }
@@ -54,10 +54,13 @@ impl CustomOp2 for FrameConvOp {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = cpu_tensor(s1, l1)?;
-        let w = cpu_tensor(s2, l2)?;
-        let y = self.kernel(&w)?.forward(&x)?;
+        let x = cpu_tensor(s1, l1, "input")?;
+        let w = cpu_tensor(s2, l2, "weight")?;
+        let bias = cpu_tensor(s3, l3, "bias")?;
+        let y = self.kernel(&w, &bias)?.forward(&x)?;
         let shape = y.shape().clone();
         Ok((CpuStorage::F32(y.flatten_all()?.to_vec1::<f32>()?), shape))
     }
@@ -66,13 +69,14 @@ impl CustomOp2 for FrameConvOp {
         &self,
         x: &Tensor,
         w: &Tensor,
+        bias: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, tp, c, h, wd) = x.dims5()?;
         let (co, _, kt, kh, kw) = w.dims5()?;
         let (_, t_out, _, ho, wo) = grad.dims5()?;
-        let conv = self.kernel(w)?;
+        let conv = self.kernel(w, bias)?;
         let k = kt * c * kh * kw;
         let p = ho * wo;
         let frame_in = c * h * wd;
@@ -151,12 +155,22 @@ impl CustomOp2 for FrameConvOp {
                 conv.col2im(dcol, h, wd, wo, ho, &mut dxs[ti * frame_in..]);
             }
         });
+        // ∂b[co] = Σ over samples, frames and pixels of ∂Y.
+        let mut db = vec![0f64; co];
+        for (i, plane) in gd.chunks_exact(p).enumerate() {
+            db[i % co] += plane.iter().map(|&v| v as f64).sum::<f64>();
+        }
+        let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
         let dx = Tensor::from_vec(dx, x.shape(), &Device::Cpu)?;
         let dw = Tensor::from_vec(dw, (b, co, kt, c, kh, kw), &Device::Cpu)?
             .sum(0)?
             .permute((0, 2, 1, 3, 4))?
             .contiguous()?;
-        Ok((Some(dx), Some(dw)))
+        Ok((
+            Some(dx),
+            Some(dw),
+            Some(Tensor::from_vec(db, co, &Device::Cpu)?),
+        ))
     }
 }
 
@@ -165,7 +179,7 @@ mod tests {
     use super::*;
     use candle_core::Var;
 
-    /// The op's gradients equal candle's conv2d autograd (a sum of per-tap 2D convs).
+    /// The op's gradients equal candle's conv2d autograd (a sum of per-tap 2D convs plus bias).
     #[test]
     fn gradients_match_candle_conv2d() {
         let dev = Device::Cpu;
@@ -176,7 +190,9 @@ mod tests {
                 Var::from_tensor(&Tensor::randn(0f32, 1., (2, 4, 3, h, w), &dev).unwrap()).unwrap();
             let wt = Var::from_tensor(&Tensor::randn(0f32, 1., (5, 3, kt, kk, kk), &dev).unwrap())
                 .unwrap();
-            let y = frame_conv_train(x.as_tensor(), wt.as_tensor(), stride, pad).unwrap();
+            let bias = Var::from_tensor(&Tensor::randn(0f32, 1., 5, &dev).unwrap()).unwrap();
+            let y = frame_conv_train(x.as_tensor(), wt.as_tensor(), bias.as_tensor(), stride, pad)
+                .unwrap();
             let (_, t_out, _, ho, wo) = y.dims5().unwrap();
             let gy = Tensor::randn(0f32, 1., y.dims(), &dev).unwrap();
             let g = (y * &gy).unwrap().sum_all().unwrap().backward().unwrap();
@@ -197,9 +213,14 @@ mod tests {
                     Some(a) => (a + yi).unwrap(),
                 });
             }
-            let r = acc.unwrap().reshape((2, t_out, 5, ho, wo)).unwrap();
+            let r = acc
+                .unwrap()
+                .reshape((2, t_out, 5, ho, wo))
+                .unwrap()
+                .broadcast_add(&bias.as_tensor().reshape((1, 1, 5, 1, 1)).unwrap())
+                .unwrap();
             let gr = (r * &gy).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [x.as_tensor(), wt.as_tensor()] {
+            for v in [x.as_tensor(), wt.as_tensor(), bias.as_tensor()] {
                 let d = crate::test_util::max_abs_diff(g.get(v).unwrap(), gr.get(v).unwrap());
                 assert!(d < 1e-3, "k_t {kt} k {kk} stride {stride}: {d}");
             }

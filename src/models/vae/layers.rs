@@ -13,6 +13,7 @@
 
 use super::conv::{group_norm_act, upsample2x_frames, CpuFrameConv};
 use super::conv_train::frame_conv_train;
+use super::norm_train::group_norm_train;
 use candle_core::{DType, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -92,14 +93,7 @@ fn train_conv(
     if !(CpuFrameConv::accepts(x) && CpuFrameConv::accepts(w5)) {
         return Ok(None);
     }
-    let y = frame_conv_train(x, w5, stride, pad)?;
-    Ok(Some(y.broadcast_add(&bias.reshape((
-        1,
-        1,
-        bias.elem_count(),
-        1,
-        1,
-    ))?)?))
+    Ok(Some(frame_conv_train(x, w5, bias, stride, pad)?))
 }
 
 fn untracked1(t: &Tensor) -> bool {
@@ -399,7 +393,17 @@ impl GroupNorm3d {
             }
         }
         let c = x.dim(2)?;
-        let mut y = self.forward_f32(x)?;
+        let mut y = if CpuFrameConv::accepts(&self.weight) {
+            group_norm_train(
+                &x.to_dtype(DType::F32)?,
+                &self.weight,
+                &self.bias,
+                self.groups,
+                self.eps,
+            )?
+        } else {
+            self.forward_f32(x)?
+        };
         if let Some(yb) = yb {
             let yb = yb.to_dtype(DType::F32)?;
             y = y.mul(&yb.narrow(2, 0, c)?)?.add(&yb.narrow(2, c, c)?)?;

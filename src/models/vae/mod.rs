@@ -20,6 +20,7 @@ pub mod distribution;
 pub mod latents;
 pub mod layers;
 pub mod model;
+pub mod norm_train;
 
 pub use coders::{Decoder3d, Encoder3d};
 pub use config::VaeConfig;
