@@ -363,6 +363,29 @@ pub(crate) fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> cand
     }
 }
 
+/// `nn.GroupNorm(x)·γ + β` on frame-major `[B, T, C, H, W]` with candle ops, in the inputs' dtype,
+/// on any device: statistics per (sample, group) over the group's channels and all T·H·W. The
+/// path off the CPU kernels, and the reference they are tested against.
+pub(crate) fn group_norm_candle(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    groups: usize,
+    eps: f64,
+) -> candle_core::Result<Tensor> {
+    let (b, t, c, h, w) = x.dims5()?;
+    let per = (c / groups) * h * w;
+    let n = (t * per) as f64;
+    let xg = x.reshape((b, t, groups, per))?;
+    let mean = (xg.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
+    let xc = xg.broadcast_sub(&mean)?;
+    let var = (xc.sqr()?.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
+    let inv = (var + eps)?.sqrt()?.recip()?;
+    let y = xc.broadcast_mul(&inv)?.reshape((b, t, c, h, w))?;
+    y.broadcast_mul(&gamma.reshape((1, 1, c, 1, 1))?)?
+        .broadcast_add(&beta.reshape((1, 1, c, 1, 1))?)
+}
+
 /// Fused `GroupNorm` (+ optional SpatialNorm `· y + b`) (+ optional SiLU) on frame-major
 /// `[B, T, C, H, W]` f32 CPU data. Statistics per (sample, group) over the group's channels and
 /// all T·H·W, accumulated in f64 (two passes: mean, then centred variance); the output is
@@ -555,33 +578,9 @@ mod tests {
         let b: Vec<f32> = vec![0.1, -0.2, 0.3, 0.0];
         let got = group_norm_act(&x, &g, &b, 2, 1e-6, Some(&yb), true).unwrap();
         // Reference with candle ops.
-        let xg = x.reshape((2, 3, 2, 2 * 30)).unwrap();
-        let n = (3 * 2 * 30) as f64;
-        let mean = (xg.sum_keepdim(3).unwrap().sum_keepdim(1).unwrap() / n).unwrap();
-        let xc = xg.broadcast_sub(&mean).unwrap();
-        let var = (xc
-            .sqr()
-            .unwrap()
-            .sum_keepdim(3)
-            .unwrap()
-            .sum_keepdim(1)
-            .unwrap()
-            / n)
-            .unwrap();
-        let y = xc
-            .broadcast_div(&(var + 1e-6).unwrap().sqrt().unwrap())
-            .unwrap()
-            .reshape((2, 3, 4, 5, 6))
-            .unwrap();
-        let gt = Tensor::new(g.as_slice(), &dev)
-            .unwrap()
-            .reshape((1, 1, 4, 1, 1))
-            .unwrap();
-        let bt = Tensor::new(b.as_slice(), &dev)
-            .unwrap()
-            .reshape((1, 1, 4, 1, 1))
-            .unwrap();
-        let y = y.broadcast_mul(&gt).unwrap().broadcast_add(&bt).unwrap();
+        let gt = Tensor::new(g.as_slice(), &dev).unwrap();
+        let bt = Tensor::new(b.as_slice(), &dev).unwrap();
+        let y = group_norm_candle(&x, &gt, &bt, 2, 1e-6).unwrap();
         let y = (y * yb.narrow(2, 0, 4).unwrap()).unwrap() + yb.narrow(2, 4, 4).unwrap();
         let want = y.unwrap().silu().unwrap();
         assert!(max_diff(&got, &want) < 1e-5);

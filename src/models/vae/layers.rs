@@ -11,7 +11,7 @@
 //! (temporal taps, the fused `conv_y | conv_b`) are built from the weights at construction, so a
 //! model is rebuilt from its variables after each optimiser update.
 
-use super::conv::{group_norm_act, upsample2x_frames, CpuFrameConv};
+use super::conv::{group_norm_act, group_norm_candle, upsample2x_frames, CpuFrameConv};
 use super::conv_train::frame_conv_train;
 use super::norm_train::group_norm_train;
 use candle_core::{DType, Tensor, D};
@@ -365,18 +365,8 @@ impl GroupNorm3d {
 
     /// The normalised, affine-transformed `x` in f32 (candle ops; any device).
     fn forward_f32(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (b, t, c, h, w) = x.dims5()?;
-        let g = self.groups;
-        let per = (c / g) * h * w;
-        let n = (t * per) as f64;
-        let xg = x.to_dtype(DType::F32)?.reshape((b, t, g, per))?;
-        let mean = (xg.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
-        let xc = xg.broadcast_sub(&mean)?;
-        let var = (xc.sqr()?.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
-        let inv = (var + self.eps)?.sqrt()?.recip()?;
-        let y = xc.broadcast_mul(&inv)?.reshape((b, t, c, h, w))?;
-        y.broadcast_mul(&self.weight.reshape((1, 1, c, 1, 1))?)?
-            .broadcast_add(&self.bias.reshape((1, 1, c, 1, 1))?)
+        let x = x.to_dtype(DType::F32)?;
+        group_norm_candle(&x, &self.weight, &self.bias, self.groups, self.eps)
     }
 
     /// `GroupNorm(x)`, then `· y + b` when `yb` = `[B, T, 2C, H, W]` (SpatialNorm3D), then SiLU

@@ -233,57 +233,9 @@ impl CustomOp3 for GroupNormOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::vae::conv::group_norm_candle;
+    use crate::test_util::rel_l2;
     use candle_core::{DType, Var};
-
-    /// The reference graph: GroupNorm written with candle ops, in f64.
-    fn group_norm_ops(x: &Tensor, g: &Tensor, b: &Tensor, groups: usize, eps: f64) -> Tensor {
-        let (bs, t, c, h, w) = x.dims5().unwrap();
-        let per = (c / groups) * h * w;
-        let n = (t * per) as f64;
-        let xg = x.reshape((bs, t, groups, per)).unwrap();
-        let mean = (xg.sum_keepdim(3).unwrap().sum_keepdim(1).unwrap() / n).unwrap();
-        let xc = xg.broadcast_sub(&mean).unwrap();
-        let var = (xc
-            .sqr()
-            .unwrap()
-            .sum_keepdim(3)
-            .unwrap()
-            .sum_keepdim(1)
-            .unwrap()
-            / n)
-            .unwrap();
-        let inv = (var + eps).unwrap().sqrt().unwrap().recip().unwrap();
-        let y = xc
-            .broadcast_mul(&inv)
-            .unwrap()
-            .reshape((bs, t, c, h, w))
-            .unwrap();
-        y.broadcast_mul(&g.reshape((1, 1, c, 1, 1)).unwrap())
-            .unwrap()
-            .broadcast_add(&b.reshape((1, 1, c, 1, 1)).unwrap())
-            .unwrap()
-    }
-
-    fn rel_l2(a: &Tensor, b: &Tensor) -> f64 {
-        let a = a.to_dtype(DType::F64).unwrap();
-        let b = b.to_dtype(DType::F64).unwrap();
-        let num = (&a - &b)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
-        let den = b
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
-        (num / den.max(1e-300)).sqrt()
-    }
 
     /// Forward and all three gradients equal the f64 candle-op graph's (odd sizes, groups of
     /// one and of several channels, several frames).
@@ -296,10 +248,13 @@ mod tests {
             let g = Tensor::randn(1f32, 0.5, c, &dev).unwrap();
             let b = Tensor::randn(0f32, 0.5, c, &dev).unwrap();
             let gy = Tensor::randn(0f32, 1., (bs, t, c, h, w), &dev).unwrap();
-            let vars: Vec<Var> = [&x, &g, &b]
-                .iter()
-                .map(|t| Var::from_tensor(t).unwrap())
-                .collect();
+            let vars = |dt: DType| -> Vec<Var> {
+                [&x, &g, &b]
+                    .iter()
+                    .map(|t| Var::from_tensor(&t.to_dtype(dt).unwrap()).unwrap())
+                    .collect()
+            };
+            let (vars, vars64) = (vars(DType::F32), vars(DType::F64));
             let y = group_norm_train(
                 vars[0].as_tensor(),
                 vars[1].as_tensor(),
@@ -309,22 +264,21 @@ mod tests {
             )
             .unwrap();
             let grads = (&y * &gy).unwrap().sum_all().unwrap().backward().unwrap();
-            let vars64: Vec<Var> = [&x, &g, &b]
-                .iter()
-                .map(|t| Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap())
-                .collect();
-            let r = group_norm_ops(
+            let r = group_norm_candle(
                 vars64[0].as_tensor(),
                 vars64[1].as_tensor(),
                 vars64[2].as_tensor(),
                 groups,
                 1e-6,
-            );
+            )
+            .unwrap();
             let gy64 = gy.to_dtype(DType::F64).unwrap();
             let rgrads = (&r * &gy64).unwrap().sum_all().unwrap().backward().unwrap();
-            assert!(rel_l2(&y, &r) < 1e-6, "forward {}", rel_l2(&y, &r));
+            // Compared in f32: the f64 reference rounded once.
+            let rel = |a: &Tensor, b: &Tensor| rel_l2(a, &b.to_dtype(DType::F32).unwrap());
+            assert!(rel(&y, &r) < 1e-6, "forward {}", rel(&y, &r));
             for (i, (v, v64)) in vars.iter().zip(&vars64).enumerate() {
-                let e = rel_l2(
+                let e = rel(
                     grads.get(v.as_tensor()).unwrap(),
                     rgrads.get(v64.as_tensor()).unwrap(),
                 );
