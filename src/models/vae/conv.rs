@@ -386,6 +386,42 @@ pub(crate) fn group_norm_candle(
         .broadcast_add(&beta.reshape((1, 1, c, 1, 1))?)
 }
 
+/// GroupNorm's (mean, rstd) of every (sample, group) of frame-major `[B, T, C, plane]` f32
+/// data, `dims` = (B, T, C, plane): over the group's channels and all T·plane, accumulated in
+/// f64 in two passes (mean, then the centred variance), one task per (sample, group).
+pub(crate) fn group_stats(
+    xd: &[f32],
+    dims: (usize, usize, usize, usize),
+    groups: usize,
+    eps: f64,
+) -> Vec<(f64, f64)> {
+    let (b, t, c, plane) = dims;
+    let cg = c / groups;
+    let n = (t * cg * plane) as f64;
+    let mut stats = vec![(0f64, 0f64); b * groups];
+    let sp = SendPtr(stats.as_mut_ptr() as *mut f32);
+    par_tasks(b * groups, 0, |task, _| {
+        let (bi, g) = (task / groups, task % groups);
+        let chunk = |ti: usize| &xd[((bi * t + ti) * c + g * cg) * plane..][..cg * plane];
+        let mut s = 0f64;
+        for ti in 0..t {
+            s += chunk(ti).iter().map(|&v| v as f64).sum::<f64>();
+        }
+        let mean = s / n;
+        let mut v = 0f64;
+        for ti in 0..t {
+            v += chunk(ti)
+                .iter()
+                .map(|&x| (x as f64 - mean).powi(2))
+                .sum::<f64>();
+        }
+        let rstd = 1.0 / (v / n + eps).sqrt();
+        // SAFETY: one task per stats entry.
+        unsafe { *(sp.get() as *mut (f64, f64)).add(task) = (mean, rstd) };
+    });
+    stats
+}
+
 /// Fused `GroupNorm` (+ optional SpatialNorm `· y + b`) (+ optional SiLU) on frame-major
 /// `[B, T, C, H, W]` f32 CPU data. Statistics per (sample, group) over the group's channels and
 /// all T·H·W, accumulated in f64 (two passes: mean, then centred variance); the output is
@@ -403,7 +439,6 @@ pub(crate) fn group_norm_act(
     let (b, t, c, h, w) = x.dims5()?;
     let cg = c / groups;
     let plane = h * w;
-    let n = (t * cg * plane) as f64;
     if let Some(yb) = yb {
         if yb.dims() != [b, t, 2 * c, h, w] {
             candle_core::bail!(
@@ -415,28 +450,7 @@ pub(crate) fn group_norm_act(
     }
     let yb = yb.map(|y| y.contiguous()).transpose()?;
     with_cpu_slice(x, |xd| -> candle_core::Result<Tensor> {
-        // Pass 1 and 2: per (b, g) mean and rstd.
-        let mut stats = vec![(0f64, 0f64); b * groups];
-        let sp = SendPtr(stats.as_mut_ptr() as *mut f32);
-        par_tasks(b * groups, 0, |task, _| {
-            let (bi, g) = (task / groups, task % groups);
-            let chunk = |ti: usize| &xd[((bi * t + ti) * c + g * cg) * plane..][..cg * plane];
-            let mut s = 0f64;
-            for ti in 0..t {
-                s += chunk(ti).iter().map(|&v| v as f64).sum::<f64>();
-            }
-            let mean = s / n;
-            let mut v = 0f64;
-            for ti in 0..t {
-                v += chunk(ti)
-                    .iter()
-                    .map(|&x| (x as f64 - mean).powi(2))
-                    .sum::<f64>();
-            }
-            let rstd = 1.0 / (v / n + eps).sqrt();
-            // SAFETY: one task per stats entry.
-            unsafe { *(sp.get() as *mut (f64, f64)).add(task) = (mean, rstd) };
-        });
+        let stats = group_stats(xd, (b, t, c, h * w), groups, eps);
         // Pass 3: normalise, modulate, activate; one task per (b, t, c) plane.
         let mut out = vec![0f32; xd.len()];
         let op = SendPtr(out.as_mut_ptr());

@@ -4,7 +4,7 @@
 //! candle's single-threaded strided sum (a third of a demo VAE step in `perf`); this backward is
 //! the closed form PyTorch's `native_group_norm_backward` uses, in two passes per (sample, group).
 
-use super::conv::{par_tasks, with_cpu_slice, SendPtr};
+use super::conv::{group_stats, par_tasks, with_cpu_slice, SendPtr};
 use crate::util::cpu::f32_slice;
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
 
@@ -59,34 +59,9 @@ impl GroupNormOp {
         })
     }
 
-    /// (mean, rstd) of every (sample, group), in f64 (two passes as `group_norm_act`).
+    /// (mean, rstd) of every (sample, group), as the inference kernel computes them.
     fn stats(&self, d: &Dims, xd: &[f32]) -> Vec<(f64, f64)> {
-        let g_n = self.groups;
-        let n = (d.t * d.cg * d.plane) as f64;
-        let mut stats = vec![(0f64, 0f64); d.b * g_n];
-        let sp = SendPtr(stats.as_mut_ptr() as *mut f32);
-        par_tasks(d.b * g_n, 0, |task, _| {
-            let (bi, g) = (task / g_n, task % g_n);
-            let chunk =
-                |ti: usize| &xd[((bi * d.t + ti) * d.c + g * d.cg) * d.plane..][..d.cg * d.plane];
-            let s: f64 = (0..d.t)
-                .map(|ti| chunk(ti).iter().map(|&v| v as f64).sum::<f64>())
-                .sum();
-            let mean = s / n;
-            let v: f64 = (0..d.t)
-                .map(|ti| {
-                    chunk(ti)
-                        .iter()
-                        .map(|&x| (x as f64 - mean).powi(2))
-                        .sum::<f64>()
-                })
-                .sum();
-            // SAFETY: one task per stats entry.
-            unsafe {
-                *(sp.get() as *mut (f64, f64)).add(task) = (mean, 1.0 / (v / n + self.eps).sqrt())
-            };
-        });
-        stats
+        group_stats(xd, (d.b, d.t, d.c, d.plane), self.groups, self.eps)
     }
 }
 
