@@ -584,3 +584,32 @@ fn stats_skips_corrupt_records_and_refuses_a_directory_output() {
         "left temp files beside the output: {temps:?}"
     );
 }
+
+/// `bench train` takes a training recipe as well as a model config: the recipe's DiT is timed
+/// (the demo recipe's 4 × 128 DiT has 1,280,807 parameters, 78 tokens), and a name that is
+/// neither says both ways it was tried.
+#[test]
+fn bench_train_accepts_a_recipe() {
+    let out = videovla(&[
+        "-q",
+        "bench",
+        "train",
+        "--config",
+        "demo",
+        "--batch",
+        "1",
+        "--repeats",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(stdout(&out).trim()).unwrap();
+    assert_eq!(
+        (v["params"].as_u64(), v["tokens"].as_u64()),
+        (Some(1_280_807), Some(78))
+    );
+    let out = videovla(&["bench", "train", "--config", "no-such-recipe"]);
+    fails_with(&out, &["neither a model config", "nor a training recipe"]);
+}

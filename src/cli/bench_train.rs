@@ -9,7 +9,7 @@
 
 use super::measure::median;
 use super::GlobalOpts;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{DType, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use clap::Args;
@@ -17,6 +17,7 @@ use std::time::Instant;
 use videovla::config::Config;
 use videovla::diffusion::{NoiseSource, Prediction, TrainingObjective};
 use videovla::models::transformer::{expected_shapes, DitInputs, Transformer};
+use videovla::train::config::TrainConfig;
 use videovla::train::optim::{AdamW, AdamWParams};
 use videovla::train::step::{step as train_step, MicroLoss, StepOptions, StepOutcome};
 use videovla::util::proc::{cpu_seconds, mib, peak_rss_bytes, reset_peak_rss, rss_bytes};
@@ -31,7 +32,8 @@ const ROBOT_ID: u32 = videovla::pipeline::RELEASED_ROBOT_ID;
 
 #[derive(Args, Debug)]
 pub struct TrainBenchArgs {
-    /// Config (preset or JSON file) that defines the benchmarked DiT.
+    /// Config (preset or JSON file) that defines the benchmarked DiT, or a training recipe
+    /// (`demo`, `configs/demo.json`, ...), whose `config` is then benchmarked.
     #[arg(long, default_value = "configs/bench-medium.json")]
     pub config: String,
     #[command(flatten)]
@@ -66,8 +68,7 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
         "--repeats and --batch must be >= 1"
     );
     let rt = g.runtime()?;
-    let cfg = Config::load(&a.config, &a.overrides.set)
-        .with_context(|| format!("config {}", a.config))?;
+    let cfg = load_model_config(&a.config, &a.overrides.set)?;
     let m = &cfg.model;
     anyhow::ensure!(
         m.has_actions(),
@@ -236,4 +237,17 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// A model config, or the `config` of a training recipe (overrides then address the recipe).
+fn load_model_config(name: &str, set: &[String]) -> Result<Config> {
+    match Config::load(name, set) {
+        Ok(c) => Ok(c),
+        Err(as_model) => match TrainConfig::load(name, set) {
+            Ok(recipe) => Ok(recipe.config),
+            Err(as_recipe) => Err(anyhow::anyhow!(
+                "config {name} is neither a model config ({as_model}) nor a training recipe ({as_recipe})"
+            )),
+        },
+    }
 }
