@@ -437,8 +437,6 @@ pub(crate) fn group_norm_act(
     silu: bool,
 ) -> candle_core::Result<Tensor> {
     let (b, t, c, h, w) = x.dims5()?;
-    let cg = c / groups;
-    let plane = h * w;
     if let Some(yb) = yb {
         if yb.dims() != [b, t, 2 * c, h, w] {
             candle_core::bail!(
@@ -449,47 +447,66 @@ pub(crate) fn group_norm_act(
         }
     }
     let yb = yb.map(|y| y.contiguous()).transpose()?;
-    with_cpu_slice(x, |xd| -> candle_core::Result<Tensor> {
-        let stats = group_stats(xd, (b, t, c, h * w), groups, eps);
-        // Pass 3: normalise, modulate, activate; one task per (b, t, c) plane.
-        let mut out = vec![0f32; xd.len()];
-        let op = SendPtr(out.as_mut_ptr());
-        let run = |ybd: Option<&[f32]>| {
-            par_tasks(b * t * c, 0, |task, _| {
-                let ci = task % c;
-                let bt = task / c;
-                let bi = bt / t;
-                let (mean, rstd) = stats[bi * groups + ci / cg];
-                let a = (rstd * gamma[ci] as f64) as f32;
-                let sh = beta[ci] - (mean as f32) * a;
-                let src = &xd[task * plane..][..plane];
-                // SAFETY: one task per output plane.
-                let dst =
-                    unsafe { std::slice::from_raw_parts_mut(op.get().add(task * plane), plane) };
-                match ybd {
-                    Some(ybd) => {
-                        let ys = &ybd[(bt * 2 * c + ci) * plane..][..plane];
-                        let bs = &ybd[(bt * 2 * c + c + ci) * plane..][..plane];
-                        for i in 0..plane {
-                            let v = (src[i] * a + sh) * ys[i] + bs[i];
-                            dst[i] = if silu { v / (1.0 + (-v).exp()) } else { v };
-                        }
-                    }
-                    None => {
-                        for i in 0..plane {
-                            let v = src[i] * a + sh;
-                            dst[i] = if silu { v / (1.0 + (-v).exp()) } else { v };
-                        }
-                    }
+    let dims = (b, t, c, h * w);
+    let out = with_cpu_slice(x, |xd| match &yb {
+        Some(y) => with_cpu_slice(y, |ybd| {
+            group_norm_planes(xd, dims, groups, eps, gamma, beta, Some(ybd), silu)
+        }),
+        None => Ok(group_norm_planes(
+            xd, dims, groups, eps, gamma, beta, None, silu,
+        )),
+    })??;
+    Tensor::from_vec(out, (b, t, c, h, w), &Device::Cpu)
+}
+
+/// The arithmetic of [`group_norm_act`] on frame-major `[B, T, C, plane]` f32 data, `dims` =
+/// (B, T, C, plane), `ybd` the SpatialNorm scale/shift `[B, T, 2C, plane]`: statistics, then
+/// one task per (b, t, c) plane writing `x·a + b'` (· y + b) (SiLU). The training op's forward
+/// runs it too, so training and inference normalise with the same bits.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn group_norm_planes(
+    xd: &[f32],
+    dims: (usize, usize, usize, usize),
+    groups: usize,
+    eps: f64,
+    gamma: &[f32],
+    beta: &[f32],
+    ybd: Option<&[f32]>,
+    silu: bool,
+) -> Vec<f32> {
+    let (b, t, c, plane) = dims;
+    let cg = c / groups;
+    let stats = group_stats(xd, dims, groups, eps);
+    let mut out = vec![0f32; xd.len()];
+    let op = SendPtr(out.as_mut_ptr());
+    par_tasks(b * t * c, 0, |task, _| {
+        let ci = task % c;
+        let bt = task / c;
+        let bi = bt / t;
+        let (mean, rstd) = stats[bi * groups + ci / cg];
+        let a = (rstd * gamma[ci] as f64) as f32;
+        let sh = beta[ci] - (mean as f32) * a;
+        let src = &xd[task * plane..][..plane];
+        // SAFETY: one task per output plane.
+        let dst = unsafe { std::slice::from_raw_parts_mut(op.get().add(task * plane), plane) };
+        match ybd {
+            Some(ybd) => {
+                let ys = &ybd[(bt * 2 * c + ci) * plane..][..plane];
+                let bs = &ybd[(bt * 2 * c + c + ci) * plane..][..plane];
+                for i in 0..plane {
+                    let v = (src[i] * a + sh) * ys[i] + bs[i];
+                    dst[i] = if silu { v / (1.0 + (-v).exp()) } else { v };
                 }
-            });
-        };
-        match &yb {
-            Some(y) => with_cpu_slice(y, |ybd| run(Some(ybd)))?,
-            None => run(None),
+            }
+            None => {
+                for i in 0..plane {
+                    let v = src[i] * a + sh;
+                    dst[i] = if silu { v / (1.0 + (-v).exp()) } else { v };
+                }
+            }
         }
-        Tensor::from_vec(out, (b, t, c, h, w), &Device::Cpu)
-    })?
+    });
+    out
 }
 
 /// Nearest ×2 in H and W of the frames `src_frames` of a frame-major `[B, T, C, H, W]` f32 CPU

@@ -1,10 +1,10 @@
-//! The differentiable twin of `conv.rs::group_norm_act` for training on the CPU: `nn.GroupNorm`
+//! The differentiable twin of `conv.rs::group_norm_act` for training on the CPU (same forward): `nn.GroupNorm`
 //! on frame-major `[B, T, C, H, W]` as one candle custom op with its own backward. Written with
 //! candle ops, every broadcast of the mean, the rstd, γ and β reduces its gradient through
 //! candle's single-threaded strided sum (a third of a demo VAE step in `perf`); this backward is
 //! the closed form PyTorch's `native_group_norm_backward` uses, in two passes per (sample, group).
 
-use super::conv::{group_stats, par_tasks, with_cpu_slice, SendPtr};
+use super::conv::{group_norm_planes, group_stats, par_tasks, with_cpu_slice, SendPtr};
 use crate::util::cpu::f32_slice;
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
 
@@ -84,22 +84,8 @@ impl CustomOp3 for GroupNormOp {
         let gamma = f32_slice(s2, l2, OP, "γ")?;
         let beta = f32_slice(s3, l3, OP, "β")?;
         let d = self.dims(l1.shape())?;
-        let stats = self.stats(&d, xd);
-        let mut out = vec![0f32; xd.len()];
-        let op = SendPtr(out.as_mut_ptr());
-        par_tasks(d.b * d.t * d.c, 0, |task, _| {
-            let ci = task % d.c;
-            let bi = task / (d.c * d.t);
-            let (mean, rstd) = stats[bi * self.groups + ci / d.cg];
-            let a = (rstd * gamma[ci] as f64) as f32;
-            let sh = beta[ci] - (mean as f32) * a;
-            // SAFETY: one task per output plane.
-            let dst =
-                unsafe { std::slice::from_raw_parts_mut(op.get().add(task * d.plane), d.plane) };
-            for (o, &v) in dst.iter_mut().zip(&xd[task * d.plane..][..d.plane]) {
-                *o = v * a + sh;
-            }
-        });
+        let dims = (d.b, d.t, d.c, d.plane);
+        let out = group_norm_planes(xd, dims, self.groups, self.eps, gamma, beta, None, false);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
