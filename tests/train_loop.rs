@@ -250,6 +250,34 @@ fn resume_logs_the_same_record_for_an_already_logged_step() {
     assert_eq!(losses(&run), before, "the resumed run logs other losses");
 }
 
+/// The latent memo changes nothing but the time: with every window's video and observation
+/// moments memoised (most of the 48 draws from ~46 training windows repeat one) the loss sequence
+/// equals that of a run encoding every window every time.
+#[test]
+fn memoised_latents_reproduce_encoding_every_time() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run_with = |name: &str, memo: usize| {
+        let run = tmp.path().join(name);
+        let mut s = sets();
+        s.extend([
+            "max_steps=12".into(),
+            "batch_size=4".into(),
+            "grad_accum=1".into(),
+            "checkpoint.every=12".into(),
+            format!("data.memo_latents={memo}"),
+        ]);
+        train_here(&run, &s, false, None).unwrap();
+        losses(&run)
+    };
+    let memo = run_with("memo", 100_000);
+    assert_eq!(memo.len(), 12, "{memo:?}");
+    assert_eq!(
+        run_with("encode", 0),
+        memo,
+        "the memoised run trains on other latents"
+    );
+}
+
 #[test]
 fn refusals_are_clear() {
     let tmp = tempfile::tempdir().unwrap();

@@ -52,12 +52,18 @@ TASKS: dict[str, tuple[str, list[str]]] = {
 }
 DEFAULT_TASKS = list(TASKS)
 
-# Fixed camera: `corner3` of Meta-World's xyz_base.xml sees the whole table and every task's
-# objects at 96 px (96x96: ~2.7 KB per JPEG frame at quality 80, so ~200 episodes fit in 25 MB). Meta-World's corner cameras are rolled by 180 degrees (the scene comes out
+# Fixed camera: `corner3` of Meta-World's xyz_base.xml, moved by CAMERA_SHIFT (world metres) and
+# narrowed from 45 to CAMERA_FOVY degrees so that it frames the tasks' workspace (every MT1 object
+# and goal range of the four tasks) rather than the whole table: at 64 px a 10 cm object shift at
+# the workspace centre is 6.9 px sideways instead of the stock view's 3.7 (under one latent cell).
+# 96x96 frames (~2.7 KB per JPEG frame at quality 80, so ~200 episodes fit in 25 MB).
+# Meta-World's corner cameras are rolled by 180 degrees (the scene comes out
 # upside down through gymnasium's renderer, which already undoes OpenGL's bottom-up rows), so
 # frames are rotated by 180 degrees (`[::-1, ::-1]`), which keeps them a physical camera view
 # (a vertical flip alone would mirror the scene).
 CAMERA = "corner3"
+CAMERA_SHIFT = (-0.3, 0.15, 0.0)
+CAMERA_FOVY = 30.0
 IMAGE_SIZE = 96
 ROTATE_180 = True
 
@@ -132,6 +138,12 @@ def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
     m.light_castshadow[:] = 0
     m.vis.quality.shadowsize = 0
     m.vis.quality.offsamples = 0
+    if camera == CAMERA:
+        import mujoco
+
+        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        m.cam_pos[cam] += np.asarray(CAMERA_SHIFT)
+        m.cam_fovy[cam] = CAMERA_FOVY
     if abs(1.0 / env.dt - ENV_HZ) > 1e-6:
         warnings.warn(f"{task}: env control rate is {1.0 / env.dt} Hz, not {ENV_HZ}")
     return env

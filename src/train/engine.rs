@@ -24,8 +24,13 @@ pub struct Engine<'a> {
     pub objective: TrainingObjective,
     pub params: TrainParams,
     /// Video posterior moments per window (`data.memo_latents` entries at most).
-    pub memo: Mutex<HashMap<(String, usize, usize), Tensor>>,
+    pub memo: Mutex<HashMap<WindowKey, Tensor>>,
+    /// Observation (pixel frame 0) posterior moments per window, as `memo`.
+    pub obs_memo: Mutex<HashMap<WindowKey, Tensor>>,
 }
+
+/// (dataset, episode, start step): the key of a window's memoised moments.
+type WindowKey = (String, usize, usize);
 
 pub fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
@@ -74,34 +79,64 @@ impl Engine<'_> {
         )?)
     }
 
-    /// Posterior sample x scaling of each window's frames, `[B, F', C, h, w]`. The frozen
-    /// encoder runs per window (so values do not depend on the batch or on the memo) and its
-    /// moments are memoised; the sample is drawn fresh from `seed`.
-    fn encode_video(&self, b: &Batch, seed: u64) -> Result<Tensor> {
-        let mut ms = Vec::with_capacity(b.keys.len());
-        for (i, key) in b.keys.iter().enumerate() {
-            let hit = self.memo.lock().expect("memo lock").get(key).cloned();
-            let m = match hit {
-                Some(m) => m,
-                None => {
-                    let x = b
-                        .frames()?
-                        .narrow(0, i, 1)?
-                        .permute((0, 2, 1, 3, 4))?
-                        .to_dtype(self.vae.dtype())?;
-                    let m = self.vae.encode_moments(&x)?;
-                    let mut memo = self.memo.lock().expect("memo lock");
-                    if memo.len() < self.r.data.memo_latents {
-                        memo.insert(key.clone(), m.clone());
-                    }
-                    m
-                }
-            };
-            ms.push(m);
+    /// The frozen encoder's moments `[1, 2C, F', h, w]` of one window's `frames` (`[1, F, 3, H,
+    /// W]`), memoised under `key` in `memo` while it holds fewer than `data.memo_latents`. The
+    /// encoder runs per window, so values do not depend on the batch or on the memo.
+    fn moments(
+        &self,
+        memo: &Mutex<HashMap<WindowKey, Tensor>>,
+        key: &WindowKey,
+        frames: impl FnOnce() -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        if let Some(m) = memo.lock().expect("memo lock").get(key) {
+            return Ok(m.clone());
         }
+        let x = frames()?
+            .permute((0, 2, 1, 3, 4))?
+            .to_dtype(self.vae.dtype())?;
+        let m = self.vae.encode_moments(&x)?;
+        let mut memo = memo.lock().expect("memo lock");
+        if memo.len() < self.r.data.memo_latents {
+            memo.insert(key.clone(), m.clone());
+        }
+        Ok(m)
+    }
+
+    /// Posterior draw (`data.vae_posterior`) x scaling of each window's frames, `[B, F', C, h,
+    /// w]`; the draw is fresh from `seed`.
+    fn encode_video(&self, b: &Batch, seed: u64) -> Result<Tensor> {
+        let frames = b.frames()?;
+        let ms = b
+            .keys
+            .iter()
+            .enumerate()
+            .map(|(i, key)| self.moments(&self.memo, key, || Ok(frames.narrow(0, i, 1)?)))
+            .collect::<Result<Vec<_>>>()?;
         let post = DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
         Ok(to_dit_latents(
             &self.draw(&post, seed)?,
+            self.r.config.vae.scaling_factor,
+        )?)
+    }
+
+    /// Posterior sample x scaling of each window's observation (pixel frame 0), `[B, 1, C, h,
+    /// w]`, as [`Self::encode`] of the batch's first frames (the release encodes the image
+    /// condition on its own and samples it), with the moments memoised per window.
+    fn encode_observation(&self, b: &Batch, seed: u64) -> Result<Tensor> {
+        let frames = b.frames()?;
+        let ms = b
+            .keys
+            .iter()
+            .enumerate()
+            .map(|(i, key)| {
+                self.moments(&self.obs_memo, key, || {
+                    Ok(frames.narrow(0, i, 1)?.narrow(1, 0, 1)?)
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let post = DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
+        Ok(to_dit_latents(
+            &post.sample(seed)?,
             self.r.config.vae.scaling_factor,
         )?)
     }
@@ -128,15 +163,13 @@ impl Engine<'_> {
             // The causal VAE's first latent frame depends on pixel frame 0 alone, so it is the
             // observation's latent; pixel noise (`augment_observation`) cannot apply to it.
             Some(m) => self.scaled_draw(&m.narrow(2, 0, 1)?, mix(&[seed, seed::POSTERIOR, 1]))?,
-            None => {
+            // Pixel noise on the observation makes every encoding new: no memo then.
+            None if train && self.r.objective.augment_observation => {
                 let obs = b.frames()?.narrow(1, 0, 1)?;
-                let obs = if train && self.r.objective.augment_observation {
-                    self.objective.augment_observation(&obs, &mut noise)?
-                } else {
-                    obs
-                };
+                let obs = self.objective.augment_observation(&obs, &mut noise)?;
                 self.encode(&obs, mix(&[seed, seed::POSTERIOR, 1]))?
             }
+            None => self.encode_observation(b, mix(&[seed, seed::POSTERIOR, 1]))?,
         };
         let img = if train {
             self.objective

@@ -154,6 +154,7 @@ fn build_engine<'a>(
         objective,
         params,
         memo: std::sync::Mutex::new(HashMap::new()),
+        obs_memo: std::sync::Mutex::new(HashMap::new()),
     })
 }
 
