@@ -102,17 +102,28 @@ impl Engine<'_> {
         Ok(m)
     }
 
-    /// Posterior draw (`data.vae_posterior`) x scaling of each window's frames, `[B, F', C, h,
-    /// w]`; the draw is fresh from `seed`.
-    fn encode_video(&self, b: &Batch, seed: u64) -> Result<Tensor> {
+    /// The posterior of each window's `frames_of(batch frames, i)` (`[1, F, 3, H, W]`), its
+    /// moments memoised per window in `memo`.
+    fn posterior(
+        &self,
+        memo: &Mutex<HashMap<WindowKey, Tensor>>,
+        b: &Batch,
+        frames_of: impl Fn(&Tensor, usize) -> candle_core::Result<Tensor>,
+    ) -> Result<DiagonalGaussian> {
         let frames = b.frames()?;
         let ms = b
             .keys
             .iter()
             .enumerate()
-            .map(|(i, key)| self.moments(&self.memo, key, || Ok(frames.narrow(0, i, 1)?)))
+            .map(|(i, key)| self.moments(memo, key, || Ok(frames_of(frames, i)?)))
             .collect::<Result<Vec<_>>>()?;
-        let post = DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
+        Ok(DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?)
+    }
+
+    /// Posterior draw (`data.vae_posterior`) x scaling of each window's frames, `[B, F', C, h,
+    /// w]`; the draw is fresh from `seed`.
+    fn encode_video(&self, b: &Batch, seed: u64) -> Result<Tensor> {
+        let post = self.posterior(&self.memo, b, |f, i| f.narrow(0, i, 1))?;
         Ok(to_dit_latents(
             &self.draw(&post, seed)?,
             self.r.config.vae.scaling_factor,
@@ -123,18 +134,7 @@ impl Engine<'_> {
     /// w]`, as [`Self::encode`] of the batch's first frames (the release encodes the image
     /// condition on its own and samples it), with the moments memoised per window.
     fn encode_observation(&self, b: &Batch, seed: u64) -> Result<Tensor> {
-        let frames = b.frames()?;
-        let ms = b
-            .keys
-            .iter()
-            .enumerate()
-            .map(|(i, key)| {
-                self.moments(&self.obs_memo, key, || {
-                    Ok(frames.narrow(0, i, 1)?.narrow(1, 0, 1)?)
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let post = DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?;
+        let post = self.posterior(&self.obs_memo, b, |f, i| f.narrow(0, i, 1)?.narrow(1, 0, 1))?;
         Ok(to_dit_latents(
             &post.sample(seed)?,
             self.r.config.vae.scaling_factor,
