@@ -262,6 +262,7 @@ fn windows_through_the_registry(root: &std::path::Path) {
         &spec,
         None,
         &[0, 3],
+        &|_| true,
     )
     .unwrap();
     assert_eq!(ws.len(), 2);

@@ -91,18 +91,22 @@ fn windows_pad_and_mask_at_episode_end() {
         ..Default::default()
     };
     let t = n - 4;
-    let w = make_windows(
-        "bridge_orig",
-        1,
-        &raw,
-        &std,
-        &ds.config.image_key,
-        &ds.config.instruction_key,
-        &spec,
-        None,
-        &[t, 0],
-    )
-    .unwrap();
+    let build = |decode: &dyn Fn(usize) -> bool| {
+        make_windows(
+            "bridge_orig",
+            1,
+            &raw,
+            &std,
+            &ds.config.image_key,
+            &ds.config.instruction_key,
+            &spec,
+            None,
+            &[t, 0],
+            decode,
+        )
+        .unwrap()
+    };
+    let w = build(&|_| true);
     let last = &w[0];
     // Frames t, t+3 are real; the rest repeat the last frame.
     assert_eq!(
@@ -129,6 +133,15 @@ fn windows_pad_and_mask_at_episode_end() {
         &[9, 3, 32, 32]
     );
     assert_eq!(last.actions_tensor(&dev).unwrap().dims(), &[6, ACTION_DIM]);
+
+    // A window whose start `decode` rejects is the same window without its frames.
+    let skipped = build(&|s| s != t);
+    assert!(skipped[0].frames.is_empty());
+    assert!(skipped[0].frames_tensor(&spec, &dev).is_err());
+    assert_eq!(skipped[1], w[1]);
+    let mut without = last.clone();
+    without.frames.clear();
+    assert_eq!(skipped[0], without);
 }
 
 #[test]

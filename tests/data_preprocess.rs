@@ -116,6 +116,7 @@ fn cache_equals_on_the_fly_encoding() {
             &spec,
             Some(&stats[&ds.name].action),
             &[s.meta.step],
+            &|_| true,
         )
         .unwrap()
         .remove(0);

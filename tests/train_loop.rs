@@ -266,16 +266,16 @@ fn memoised_latents_reproduce_encoding_every_time() {
             "checkpoint.every=12".into(),
             format!("data.memo_latents={memo}"),
         ]);
-        train_here(&run, &s, false, None).unwrap();
-        losses(&run)
+        let summary = train_here(&run, &s, false, None).unwrap();
+        (losses(&run), summary.windows_undecoded)
     };
-    let memo = run_with("memo", 100_000);
+    let (memo, undecoded) = run_with("memo", 100_000);
     assert_eq!(memo.len(), 12, "{memo:?}");
-    assert_eq!(
-        run_with("encode", 0),
-        memo,
-        "the memoised run trains on other latents"
-    );
+    // Windows drawn again come without their frames, and the losses stay the same.
+    assert!(undecoded > 0, "no memoised window was drawn again");
+    let (encode, none) = run_with("encode", 0);
+    assert_eq!(none, 0);
+    assert_eq!(encode, memo, "the memoised run trains on other latents");
 }
 
 #[test]

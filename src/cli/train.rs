@@ -116,6 +116,12 @@ pub fn run(g: &GlobalOpts, a: TrainArgs) -> Result<()> {
         s.frozen_params,
         s.skipped_nonfinite
     );
+    if s.windows_undecoded > 0 {
+        println!(
+            "{} windows drawn without decoding their frames (latents memoised)",
+            s.windows_undecoded
+        );
+    }
     if let Some(l) = s.last_loss {
         println!("last train loss {l:.5}");
     }

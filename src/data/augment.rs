@@ -357,7 +357,10 @@ pub fn augment_windows(windows: &mut [Window], spec: &WindowSpec, cfg: &AugmentC
     let mut rng = SplitMix64::new(seed ^ AUGMENT_SALT);
     for w in windows {
         let p = AugmentParams::sample(cfg, &mut rng, spec.height, spec.width);
-        apply(&mut w.frames, spec, &p);
+        // A window built without frames still draws its parameters: the stream stays the same.
+        if !w.frames.is_empty() {
+            apply(&mut w.frames, spec, &p);
+        }
     }
 }
 

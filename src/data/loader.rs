@@ -145,6 +145,7 @@ fn run_job(
         spec,
         st,
         &s,
+        &|_| true,
     )?;
     augment_windows(&mut windows, spec, augment, job.seed);
     Ok(windows)

@@ -572,6 +572,7 @@ fn encode_shard(
             &p.spec,
             st,
             &starts,
+            &|_| true,
         )?;
         for w in &windows {
             let (m, l) = encode_window(vae, &w.frames_tensor(&p.spec, &Device::Cpu)?)?;

@@ -97,7 +97,8 @@ pub struct Window {
     /// Start step (in the standardised episode).
     pub step: usize,
     pub instruction: String,
-    /// `[num_frames, 3, height, width]` in [-1, 1]; frame 0 is the observation.
+    /// `[num_frames, 3, height, width]` in [-1, 1]; frame 0 is the observation. Empty when the
+    /// window was built without its frames (see [`make_windows`]).
     pub frames: Vec<f32>,
     pub frame_mask: Vec<bool>,
     /// `[action_chunk]` normalised 7-D actions in the configured order.
@@ -112,6 +113,12 @@ impl Window {
         spec: &WindowSpec,
         dev: &candle_core::Device,
     ) -> Result<candle_core::Tensor> {
+        if self.frames.is_empty() {
+            return Err(Error::msg(format!(
+                "{} episode {} step {}: the window was built without its frames",
+                self.dataset, self.episode, self.step
+            )));
+        }
         Ok(candle_core::Tensor::from_slice(
             &self.frames,
             (spec.num_frames, 3, spec.height, spec.width),
@@ -173,6 +180,8 @@ pub fn action_chunk(
 }
 
 /// Builds the windows starting at `starts` of one episode, decoding each needed frame once.
+/// Only the windows whose start `decode` accepts get their frames: a trainer whose VAE latents
+/// of a window are memoised skips its JPEG decoding and resizing.
 #[allow(clippy::too_many_arguments)]
 pub fn make_windows(
     dataset: &str,
@@ -184,6 +193,7 @@ pub fn make_windows(
     spec: &WindowSpec,
     stats: Option<&DimStats>,
     starts: &[usize],
+    decode: &dyn Fn(usize) -> bool,
 ) -> Result<Vec<Window>> {
     let n = std.actions.len();
     if n == 0 {
@@ -204,8 +214,9 @@ pub fn make_windows(
             )));
         }
         let (idx, frame_mask) = frame_indices(n, t, spec);
-        let mut frames = Vec::with_capacity(spec.num_frames * frame_len);
-        for &j in &idx {
+        let decoded = if decode(t) { idx.as_slice() } else { &[] };
+        let mut frames = Vec::with_capacity(decoded.len() * frame_len);
+        for &j in decoded {
             let raw_step = std.source_steps[j];
             if let std::collections::hash_map::Entry::Vacant(slot) = cache.entry(raw_step) {
                 let bytes = images.get(raw_step).ok_or_else(|| {

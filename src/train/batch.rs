@@ -9,8 +9,9 @@ use candle_core::{Device, Tensor};
 
 /// A batch ready for the objective.
 pub struct Batch {
-    /// `[B, F, 3, H, W]` frames in [-1, 1] (None for a batch from the latent cache).
-    pub frames: Option<Tensor>,
+    /// `[F, 3, H, W]` frames in [-1, 1] per sample: `None` for a window built without them (the
+    /// trainer holds its latents) and for every sample of the latent cache.
+    pub frames: Vec<Option<Tensor>>,
     /// `[B, 2C, F', h, w]` cached VAE posterior moments (mean, then log-variance; unscaled).
     pub moments: Option<Tensor>,
     pub actions: Tensor,
@@ -29,7 +30,11 @@ impl Batch {
     ) -> Result<Self> {
         let frames = windows
             .iter()
-            .map(|w| w.frames_tensor(spec, dev))
+            .map(|w| {
+                (!w.frames.is_empty())
+                    .then(|| w.frames_tensor(spec, dev))
+                    .transpose()
+            })
             .collect::<Result<Vec<_>>>()?;
         let actions = windows
             .iter()
@@ -37,7 +42,7 @@ impl Batch {
             .collect::<Result<Vec<_>>>()?;
         let instructions: Vec<&str> = windows.iter().map(|w| w.instruction.as_str()).collect();
         Ok(Self {
-            frames: Some(Tensor::stack(&frames, 0)?),
+            frames,
             moments: None,
             actions: Tensor::stack(&actions, 0)?,
             text: text.embed(&instructions)?.to_device(dev)?,
@@ -57,7 +62,7 @@ impl Batch {
         let actions: Vec<Tensor> = samples.iter().map(|s| s.actions.clone()).collect();
         let text: Vec<Tensor> = samples.iter().map(|s| s.text_embedding.clone()).collect();
         Ok(Self {
-            frames: None,
+            frames: vec![None; samples.len()],
             moments: Some(Tensor::stack(&moments, 0)?.to_device(dev)?),
             actions: Tensor::stack(&actions, 0)?.to_device(dev)?,
             text: Tensor::stack(&text, 0)?.to_device(dev)?,
@@ -68,9 +73,22 @@ impl Batch {
         })
     }
 
-    pub fn frames(&self) -> Result<&Tensor> {
-        self.frames
-            .as_ref()
-            .ok_or_else(|| Error::msg("a latent-cache batch has no pixel frames"))
+    /// Sample `i`'s frames as `[1, F, 3, H, W]`.
+    pub fn window_frames(&self, i: usize) -> Result<Tensor> {
+        match self.frames.get(i) {
+            Some(Some(f)) => Ok(f.unsqueeze(0)?),
+            _ => Err(Error::msg(format!(
+                "sample {i} of the batch has no pixel frames (a latent-cache sample, or a \
+                 window built without them)"
+            ))),
+        }
+    }
+
+    /// All frames, `[B, F, 3, H, W]`.
+    pub fn frames(&self) -> Result<Tensor> {
+        let all = (0..self.frames.len())
+            .map(|i| self.window_frames(i))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&all, 0)?)
     }
 }

@@ -661,6 +661,14 @@ impl TrainConfig {
             },
             e => e,
         })?;
+        // A memo keyed by window would freeze each window's first augmented view.
+        if self.data.augment.enabled && self.data.memo_latents > 0 {
+            return Err(Error::field(
+                "data.memo_latents",
+                self.data.memo_latents,
+                "0 while data.augment.enabled is true (augmented frames encode anew every draw)",
+            ));
+        }
         if self.init.from != InitFrom::Scratch && self.init.path.is_none() {
             return Err(Error::field(
                 "init.path",
@@ -748,6 +756,22 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("num_action_tokens"), "{e}");
+        // The demo memoises latents, which augmentation would freeze.
+        let e = TrainConfig::load("demo", &["data.augment.enabled=true".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("data.memo_latents") && e.contains("augment"),
+            "{e}"
+        );
+        TrainConfig::load(
+            "demo",
+            &[
+                "data.augment.enabled=true".into(),
+                "data.memo_latents=0".into(),
+            ],
+        )
+        .unwrap();
     }
 
     #[test]

@@ -192,8 +192,14 @@ impl Datasets {
     }
 
     /// The window of a seeded draw over the train or held-out episodes: a dataset by weight
-    /// among those with episodes in the pool, an episode and a start step uniformly.
-    pub fn draw(&mut self, seed: u64, held: bool) -> Result<Window> {
+    /// among those with episodes in the pool, an episode and a start step uniformly; its frames
+    /// only if `decode(dataset, episode, start)`.
+    pub fn draw(
+        &mut self,
+        seed: u64,
+        held: bool,
+        decode: &dyn Fn(&str, usize, usize) -> bool,
+    ) -> Result<Window> {
         let mut r = Rng::new(seed);
         let w: Vec<f64> = self
             .sets
@@ -210,7 +216,9 @@ impl Datasets {
             .ok_or_else(|| Error::msg("no episodes to draw windows from"))?;
         let pool = self.sets[d].pool(held);
         let e = pool[r.range(0, pool.len())];
-        let mut w = self.episode_windows(d, e, |n| vec![r.range(0, n)])?;
+        let name = self.sets[d].ds.name.clone();
+        let mut w =
+            self.episode_windows(d, e, |n| vec![r.range(0, n)], &|t| decode(&name, e, t))?;
         w.pop().ok_or_else(|| {
             Error::msg(format!(
                 "{} episode {e}: no window drawn",
@@ -220,12 +228,14 @@ impl Datasets {
     }
 
     /// The windows of episode `e` of dataset `d` (index into `sets`) starting at the steps
-    /// `starts(n)` picks, `n` being the episode's step count (>= 1).
+    /// `starts(n)` picks, `n` being the episode's step count (>= 1); those whose start `decode`
+    /// rejects come without their frames.
     pub fn episode_windows(
         &mut self,
         d: usize,
         e: usize,
         starts: impl FnOnce(usize) -> Vec<usize>,
+        decode: &dyn Fn(usize) -> bool,
     ) -> Result<Vec<Window>> {
         let set = &self.sets[d];
         let ep = self.cache.get((d, e), || set.ds.episode(e))?;
@@ -249,6 +259,7 @@ impl Datasets {
             &self.spec,
             st,
             &starts(n),
+            decode,
         )
     }
 }

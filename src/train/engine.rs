@@ -30,7 +30,7 @@ pub struct Engine<'a> {
 }
 
 /// (dataset, episode, start step): the key of a window's memoised moments.
-type WindowKey = (String, usize, usize);
+pub type WindowKey = (String, usize, usize);
 
 pub fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
@@ -102,28 +102,35 @@ impl Engine<'_> {
         Ok(m)
     }
 
-    /// The posterior of each window's `frames_of(batch frames, i)` (`[1, F, 3, H, W]`), its
-    /// moments memoised per window in `memo`.
+    /// The posterior of `frames_of` each window's `[1, F, 3, H, W]` frames, its moments memoised
+    /// per window in `memo`; a window's frames are read only on a memo miss.
     fn posterior(
         &self,
         memo: &Mutex<HashMap<WindowKey, Tensor>>,
         b: &Batch,
-        frames_of: impl Fn(&Tensor, usize) -> candle_core::Result<Tensor>,
+        frames_of: impl Fn(Tensor) -> candle_core::Result<Tensor>,
     ) -> Result<DiagonalGaussian> {
-        let frames = b.frames()?;
         let ms = b
             .keys
             .iter()
             .enumerate()
-            .map(|(i, key)| self.moments(memo, key, || Ok(frames_of(frames, i)?)))
+            .map(|(i, key)| self.moments(memo, key, || Ok(frames_of(b.window_frames(i)?)?)))
             .collect::<Result<Vec<_>>>()?;
         Ok(DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?)
+    }
+
+    /// Whether the loss of window `key` reads its pixels: not once both its memos hold it and
+    /// the observation takes no pixel noise.
+    pub fn needs_pixels(&self, key: &WindowKey) -> bool {
+        self.r.objective.augment_observation
+            || !self.memo.lock().expect("memo lock").contains_key(key)
+            || !self.obs_memo.lock().expect("memo lock").contains_key(key)
     }
 
     /// Posterior draw (`data.vae_posterior`) x scaling of each window's frames, `[B, F', C, h,
     /// w]`; the draw is fresh from `seed`.
     fn encode_video(&self, b: &Batch, seed: u64) -> Result<Tensor> {
-        let post = self.posterior(&self.memo, b, |f, i| f.narrow(0, i, 1))?;
+        let post = self.posterior(&self.memo, b, Ok)?;
         Ok(to_dit_latents(
             &self.draw(&post, seed)?,
             self.r.config.vae.scaling_factor,
@@ -134,7 +141,7 @@ impl Engine<'_> {
     /// w]`, as [`Self::encode`] of the batch's first frames (the release encodes the image
     /// condition on its own and samples it), with the moments memoised per window.
     fn encode_observation(&self, b: &Batch, seed: u64) -> Result<Tensor> {
-        let post = self.posterior(&self.obs_memo, b, |f, i| f.narrow(0, i, 1)?.narrow(1, 0, 1))?;
+        let post = self.posterior(&self.obs_memo, b, |f| f.narrow(1, 0, 1))?;
         Ok(to_dit_latents(
             &post.sample(seed)?,
             self.r.config.vae.scaling_factor,

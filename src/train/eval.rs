@@ -7,6 +7,7 @@ use super::datasets::Datasets;
 use super::engine::{scalar, Engine};
 use super::metrics::ValRecord;
 use super::seed::{self, mix};
+use super::source::all_pixels;
 use super::text::TextEmbeddings;
 use crate::data::stats::DimStats;
 use crate::data::transforms::ACTION_DIM;
@@ -48,7 +49,7 @@ impl Validation {
         }
         let n = (r.validation.batches * r.batch_size).max(r.validation.open_loop_windows);
         let windows: Vec<Window> = (0..n)
-            .map(|i| data.draw(mix(&[r.seed, seed::VAL, i as u64]), true))
+            .map(|i| data.draw(mix(&[r.seed, seed::VAL, i as u64]), true, &all_pixels))
             .collect::<Result<_>>()?;
         if !windows.is_empty() {
             let texts: Vec<&str> = windows.iter().map(|w| w.instruction.as_str()).collect();

@@ -7,7 +7,7 @@ use super::batch::Batch;
 use super::config::TrainConfig;
 use super::datasets::Datasets;
 use super::seed::{self, mix};
-use super::source::WindowSource;
+use super::source::{Pixels, WindowSource};
 use super::text::TextEmbeddings;
 use crate::data::latent_cache::{component_fingerprint, sha256_hex, LatentCache, LatentSample};
 use crate::data::loader::pick_weighted;
@@ -53,6 +53,7 @@ impl WindowSource for CachedWindows {
         first: u64,
         n: usize,
         dev: &Device,
+        _pixels: Pixels,
     ) -> Result<Batch> {
         let samples = (first..first + n as u64)
             .map(|k| self.sample(data, k))

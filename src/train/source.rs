@@ -5,6 +5,9 @@
 //!
 //! Sample k of the stream is drawn from a generator seeded by (seed, k) alone, so the source's
 //! whole state is the count of samples drawn (`TrainerState::samples_drawn`).
+//!
+//! The trainer says which windows need their pixels ([`Pixels`]): a window whose VAE latents it
+//! has memoised comes without frames, saving its JPEG decoding and resizing.
 
 use super::batch::Batch;
 use super::datasets::Datasets;
@@ -15,9 +18,17 @@ use crate::data::window::Window;
 use crate::Result;
 use candle_core::Device;
 
+/// Whether the window of (dataset, episode, start step) needs its frames.
+pub type Pixels<'a> = &'a dyn Fn(&str, usize, usize) -> bool;
+
+/// Every window needs its frames.
+pub fn all_pixels(_: &str, _: usize, _: usize) -> bool {
+    true
+}
+
 /// A seeded stream of training batches.
 pub trait WindowSource {
-    /// The batch of stream samples `first .. first + n`.
+    /// The batch of stream samples `first .. first + n`, frames only where `pixels` says.
     fn batch(
         &mut self,
         data: &mut Datasets,
@@ -25,6 +36,7 @@ pub trait WindowSource {
         first: u64,
         n: usize,
         dev: &Device,
+        pixels: Pixels,
     ) -> Result<Batch>;
 }
 
@@ -37,10 +49,10 @@ pub struct OnTheFly {
 }
 
 impl OnTheFly {
-    /// Training sample `k`.
-    pub fn window(&self, data: &mut Datasets, k: u64) -> Result<Window> {
+    /// Training sample `k`, its frames only where `pixels` says.
+    pub fn window(&self, data: &mut Datasets, k: u64, pixels: Pixels) -> Result<Window> {
         let s = mix(&[self.seed, seed::SAMPLE, k]);
-        let mut w = data.draw(s, false)?;
+        let mut w = data.draw(s, false, pixels)?;
         augment_windows(std::slice::from_mut(&mut w), &data.spec, &self.augment, s);
         Ok(w)
     }
@@ -54,9 +66,10 @@ impl WindowSource for OnTheFly {
         first: u64,
         n: usize,
         dev: &Device,
+        pixels: Pixels,
     ) -> Result<Batch> {
         let windows = (first..first + n as u64)
-            .map(|k| self.window(data, k))
+            .map(|k| self.window(data, k, pixels))
             .collect::<Result<Vec<_>>>()?;
         Batch::from_windows(&windows, &data.spec, text, dev)
     }

@@ -34,7 +34,7 @@ use super::params::TrainParams;
 use super::plot::write_run_plot;
 use super::seed::{self, mix};
 use super::setup::{self, Components};
-use super::source::{OnTheFly, WindowSource};
+use super::source::{all_pixels, OnTheFly, WindowSource};
 use super::step::{self, StepOptions};
 use super::text::TextEmbeddings;
 use crate::bundle::NORM_STATS_FILE;
@@ -81,6 +81,9 @@ pub struct TrainSummary {
     pub trainable_params: usize,
     pub frozen_params: usize,
     pub skipped_nonfinite: usize,
+    /// Windows drawn (by this process, since it started) without their frames, their latents
+    /// being memoised.
+    pub windows_undecoded: u64,
 }
 
 /// The recipe, the checkpoint to resume from and its state: `--resume` continues `latest`
@@ -161,7 +164,7 @@ fn build_engine<'a>(
 /// Logs what this VAE and scaling give the DiT (it expects roughly unit-variance latents;
 /// CogVideoX-5B's scaling_factor 0.7 does that for its VAE).
 fn report_latent_scale(engine: &Engine, data: &mut Datasets) -> Result<()> {
-    let w = data.draw(mix(&[engine.r.seed, seed::SAMPLE, 0]), false)?;
+    let w = data.draw(mix(&[engine.r.seed, seed::SAMPLE, 0]), false, &all_pixels)?;
     let frames = w.frames_tensor(&data.spec, engine.dev)?.unsqueeze(0)?;
     let z = engine.encode(&frames, 0)?;
     let std = scalar(&z.flatten_all()?.var(0)?)?.sqrt();
@@ -298,6 +301,7 @@ pub fn train_on(
     let mut last_ckpt = resume_from.clone();
     let elapsed0 = state.elapsed_s;
     let name = r.name.clone().unwrap_or_else(|| "run".into());
+    let undecoded = std::cell::Cell::new(0u64);
     while state.step < r.max_steps {
         let step = state.step;
         let lr = super::lr::lr_at(r.optimizer.lr, &r.schedule, step, r.max_steps);
@@ -311,7 +315,12 @@ pub fn train_on(
         let samples = &mut state.samples_drawn;
         let draw = |micro| {
             let mine = shard.samples(*samples, r.batch_size);
-            let b = source.batch(&mut data, &mut text, mine.start, r.batch_size, dev)?;
+            let pixels = |d: &str, e, t| {
+                let need = engine.needs_pixels(&(d.to_string(), e, t));
+                undecoded.set(undecoded.get() + u64::from(!need));
+                need
+            };
+            let b = source.batch(&mut data, &mut text, mine.start, r.batch_size, dev, &pixels)?;
             *samples += shard.stride(r.batch_size);
             engine.loss(&dit, &b, shard.step_seed(r.seed, step, micro), true)
         };
@@ -429,5 +438,6 @@ pub fn train_on(
         trainable_params: n_train,
         frozen_params: n_frozen,
         skipped_nonfinite: state.skipped_nonfinite,
+        windows_undecoded: undecoded.get(),
     })
 }

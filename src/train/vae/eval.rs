@@ -50,8 +50,12 @@ impl HeldOutClips {
         let mut clips = Vec::new();
         'sets: for d in 0..data.sets.len() {
             for e in data.sets[d].held.clone() {
-                let ws =
-                    data.episode_windows(d, e, |n| (0..n / span).map(|i| i * span).collect())?;
+                let ws = data.episode_windows(
+                    d,
+                    e,
+                    |n| (0..n / span).map(|i| i * span).collect(),
+                    &|_| true,
+                )?;
                 for w in ws {
                     if max > 0 && clips.len() >= max {
                         break 'sets;

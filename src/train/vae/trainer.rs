@@ -18,7 +18,7 @@ use crate::train::engine::scalar;
 use crate::train::metrics::{progress_bar, Interval, MetricsLog};
 use crate::train::optim::{AdamW, AdamWParams};
 use crate::train::seed::{self, mix};
-use crate::train::source::OnTheFly;
+use crate::train::source::{all_pixels, OnTheFly};
 use crate::train::step::{self, MicroLoss, StepOptions};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
@@ -97,7 +97,7 @@ fn clip_batch(
     dev: &Device,
 ) -> Result<Tensor> {
     let clips = (first..first + n as u64)
-        .map(|k| clip_tensor(&src.window(data, k)?, data, dev))
+        .map(|k| clip_tensor(&src.window(data, k, &all_pixels)?, data, dev))
         .collect::<Result<Vec<_>>>()?;
     Ok(Tensor::cat(&clips, 0)?)
 }
