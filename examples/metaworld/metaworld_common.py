@@ -67,6 +67,16 @@ CAMERA_FOVY = 30.0
 IMAGE_SIZE = 96
 ROTATE_180 = True
 
+# What the camera must show to make a task solvable from pixels, rendered larger or brighter (visual
+# only: sites and colours take no part in MuJoCo's contacts or in the tasks' rewards). Reach and
+# push draw their goal as a 2 cm sphere, under 3 px at 64x64, which an 8x downsampling VAE drops:
+# it is drawn at the task's success radius instead (`reach_dist <= 0.05` in SawyerReachV3Env,
+# `TARGET_RADIUS = 0.05` in SawyerPushV3Env), so the marker is the region the hand or puck must
+# enter. Push's puck is textured dark red on the brown table; untextured it renders in its own pure
+# red (`objGeom`'s rgba).
+GOAL_MARKER_RADIUS = {"reach-v3": 0.05, "push-v3": 0.05}
+UNTEXTURED_GEOMS = {"push-v3": ["objGeom"]}
+
 # Meta-World's MT1 task lists (object/goal placements) are drawn from a seed: demos use seed
 # DEMO_SEED, the closed-loop evaluation EVAL_SEED, so evaluation placements are not the training
 # ones. Each MT1 benchmark holds MT1_TASKS placements.
@@ -129,7 +139,8 @@ def benchmark(task: str, seed: int):
 
 def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
     """The task's env rendering `size`x`size` RGB from `camera`, shadows and reflections off
-    (cheap and deterministic on a software renderer)."""
+    (cheap and deterministic on a software renderer), with the task's goal marker and puck drawn
+    as GOAL_MARKER_RADIUS and UNTEXTURED_GEOMS say."""
     env = mt1.train_classes[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
     m = env.model
     # No reflections, no shadow maps, no multisampling: set before the first render, which creates
@@ -138,12 +149,20 @@ def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
     m.light_castshadow[:] = 0
     m.vis.quality.shadowsize = 0
     m.vis.quality.offsamples = 0
-    if camera == CAMERA:
+    if camera == CAMERA or task in GOAL_MARKER_RADIUS or task in UNTEXTURED_GEOMS:
         import mujoco
 
-        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        m.cam_pos[cam] += np.asarray(CAMERA_SHIFT)
-        m.cam_fovy[cam] = CAMERA_FOVY
+        def ident(kind, name):
+            return mujoco.mj_name2id(m, kind, name)
+
+        if camera == CAMERA:
+            cam = ident(mujoco.mjtObj.mjOBJ_CAMERA, camera)
+            m.cam_pos[cam] += np.asarray(CAMERA_SHIFT)
+            m.cam_fovy[cam] = CAMERA_FOVY
+        if task in GOAL_MARKER_RADIUS:
+            m.site_size[ident(mujoco.mjtObj.mjOBJ_SITE, "goal"), 0] = GOAL_MARKER_RADIUS[task]
+        for name in UNTEXTURED_GEOMS.get(task, []):
+            m.geom_matid[ident(mujoco.mjtObj.mjOBJ_GEOM, name)] = -1
     if abs(1.0 / env.dt - ENV_HZ) > 1e-6:
         warnings.warn(f"{task}: env control rate is {1.0 / env.dt} Hz, not {ENV_HZ}")
     return env
