@@ -149,23 +149,28 @@ def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
     m.light_castshadow[:] = 0
     m.vis.quality.shadowsize = 0
     m.vis.quality.offsamples = 0
-    if camera == CAMERA or task in GOAL_MARKER_RADIUS or task in UNTEXTURED_GEOMS:
-        import mujoco
+    import mujoco
 
-        def ident(kind, name):
-            return mujoco.mj_name2id(m, kind, name)
+    def ident(kind, name):
+        return mujoco.mj_name2id(m, kind, name)
 
-        if camera == CAMERA:
-            cam = ident(mujoco.mjtObj.mjOBJ_CAMERA, camera)
-            m.cam_pos[cam] += np.asarray(CAMERA_SHIFT)
-            m.cam_fovy[cam] = CAMERA_FOVY
-        if task in GOAL_MARKER_RADIUS:
-            m.site_size[ident(mujoco.mjtObj.mjOBJ_SITE, "goal"), 0] = GOAL_MARKER_RADIUS[task]
-        for name in UNTEXTURED_GEOMS.get(task, []):
-            m.geom_matid[ident(mujoco.mjtObj.mjOBJ_GEOM, name)] = -1
+    if camera == CAMERA:
+        cam = ident(mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        m.cam_pos[cam] += np.asarray(CAMERA_SHIFT)
+        m.cam_fovy[cam] = CAMERA_FOVY
+    if task in GOAL_MARKER_RADIUS:
+        m.site_size[ident(mujoco.mjtObj.mjOBJ_SITE, "goal"), 0] = GOAL_MARKER_RADIUS[task]
+    for name in UNTEXTURED_GEOMS.get(task, []):
+        m.geom_matid[ident(mujoco.mjtObj.mjOBJ_GEOM, name)] = -1
     if abs(1.0 / env.dt - ENV_HZ) > 1e-6:
         warnings.warn(f"{task}: env control rate is {1.0 / env.dt} Hz, not {ENV_HZ}")
     return env
+
+
+def render_settings() -> dict:
+    """What `make_env` changes in the rendering, as recorded beside demos and evaluation results."""
+    return {"camera": CAMERA, "camera_shift": list(CAMERA_SHIFT), "camera_fovy": CAMERA_FOVY,
+            "goal_marker_radius": GOAL_MARKER_RADIUS, "untextured_geoms": UNTEXTURED_GEOMS}
 
 
 def reset(env, mt1, placement: int):

@@ -95,7 +95,7 @@ def cmd_record(args):
     if raw.exists():
         shutil.rmtree(raw)
     raw.mkdir(parents=True)
-    summary = {"tasks": {}, "camera": C.CAMERA, "camera_shift": list(C.CAMERA_SHIFT), "camera_fovy": C.CAMERA_FOVY, "goal_marker_radius": C.GOAL_MARKER_RADIUS, "untextured_geoms": C.UNTEXTURED_GEOMS, "image_size": args.size, "control_hz": C.CONTROL_HZ,
+    summary = {"tasks": {}, **C.render_settings(), "image_size": args.size, "control_hz": C.CONTROL_HZ,
                "action_repeat": C.ACTION_REPEAT, "seed": C.DEMO_SEED, "jpeg_quality": args.jpeg_quality, "post_success": args.post_success,
                "max_steps": args.max_steps}
     want = args.train_episodes + args.val_episodes

@@ -247,7 +247,7 @@ def main():
             ap.error(f"--unnorm-key must name one of {list(stats)}")
         mean_action = np.asarray(stats[key]["action"]["mean"], np.float32)
     results = {"policy": args.policy, "tasks": {}, "execute_first": args.execute_first,
-               "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, "camera": C.CAMERA, "camera_shift": list(C.CAMERA_SHIFT), "camera_fovy": C.CAMERA_FOVY, "goal_marker_radius": C.GOAL_MARKER_RADIUS, "untextured_geoms": C.UNTEXTURED_GEOMS,
+               "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, **C.render_settings(),
                "image_size": args.size, "eval_seed": C.EVAL_SEED,
                "server_metadata": {k: (v.tolist() if isinstance(v, np.ndarray) else v)
                                    for k, v in (policy.metadata if policy else {}).items()}}
