@@ -278,6 +278,40 @@ fn memoised_latents_reproduce_encoding_every_time() {
     assert_eq!(encode, memo, "the memoised run trains on other latents");
 }
 
+/// The recipe's `gradient_checkpointing` reaches the step: the same run with and without it
+/// takes the same first loss (the forward is unchanged) and keeps within f32 rounding after.
+#[test]
+fn gradient_checkpointing_trains_like_the_plain_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run_with = |name: &str, on: bool| {
+        let run = tmp.path().join(name);
+        let mut s = sets();
+        s.extend([
+            "max_steps=4".into(),
+            "checkpoint.every=4".into(),
+            format!("gradient_checkpointing={on}"),
+        ]);
+        train_here(&run, &s, false, None).unwrap();
+        (losses(&run), weights(&run, 4))
+    };
+    let ((plain, w_plain), (ckpt, w_ckpt)) = (run_with("plain", false), run_with("ckpt", true));
+    // The recomputed blocks sum their gradients in another order, so the weights differ in the
+    // last bits: identical bytes would mean the switch never reached the step.
+    assert_ne!(w_plain, w_ckpt, "gradient_checkpointing changed nothing");
+    assert_eq!(plain.len(), 4, "{plain:?}");
+    assert_eq!(plain[0], ckpt[0], "the first step's losses differ");
+    for (a, b) in plain.iter().zip(&ckpt) {
+        let rel = (a.1 - b.1).abs() / a.1.abs().max(1e-12);
+        assert!(
+            rel < 1e-4,
+            "step {}: loss {} vs {} with checkpointing",
+            a.0,
+            a.1,
+            b.1
+        );
+    }
+}
+
 #[test]
 fn refusals_are_clear() {
     let tmp = tempfile::tempdir().unwrap();

@@ -16,7 +16,7 @@ use clap::Args;
 use std::time::Instant;
 use videovla::config::Config;
 use videovla::diffusion::{NoiseSource, Prediction, TrainingObjective};
-use videovla::models::transformer::{expected_shapes, DitInputs, Transformer};
+use videovla::models::transformer::{expected_shapes, DitInputs, GradSink, Transformer};
 use videovla::train::config::TrainConfig;
 use videovla::train::optim::{AdamW, AdamWParams};
 use videovla::train::step::{step as train_step, MicroLoss, StepOptions, StepOutcome};
@@ -53,6 +53,9 @@ pub struct TrainBenchArgs {
     /// Seed of the weights, inputs and noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Activation checkpointing per transformer block (the recipe's `gradient_checkpointing`).
+    #[arg(long)]
+    pub gradient_checkpointing: bool,
     /// Print one JSON line instead of the human summary.
     #[arg(long)]
     pub json: bool,
@@ -161,7 +164,11 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
             inp.image_latents = Some(&concat);
             inp.actions = Some(&nb.actions);
             inp.robot_ids = Some(&ids);
-            let out = model.forward(&inp)?;
+            let sink = a.gradient_checkpointing.then(GradSink::new);
+            let out = match &sink {
+                Some(sink) => model.forward_checkpointed(&inp, sink)?,
+                None => model.forward(&inp)?,
+            };
             let action = out
                 .action
                 .ok_or_else(|| videovla::Error::msg("model has no action head"))?;
@@ -171,11 +178,9 @@ pub fn run_train(g: &GlobalOpts, a: TrainBenchArgs) -> Result<()> {
             };
             let loss = obj.loss(&nb, &pred, &x0, &actions)?;
             // The parts are not reported: skip their device syncs.
-            Ok(MicroLoss {
-                total: loss.total,
-                video: f64::NAN,
-                action: f64::NAN,
-            })
+            let mut l = MicroLoss::new(loss.total, f64::NAN, f64::NAN);
+            l.sink = sink;
+            Ok(l)
         })?;
         match out {
             StepOutcome::Applied(s) => Ok((s.loss, s.phase_s)),

@@ -425,6 +425,10 @@ pub struct TrainConfig {
     pub seed: u64,
     #[serde(default)]
     pub precision: Precision,
+    /// Activation checkpointing per transformer block (diffusers `enable_gradient_checkpointing`):
+    /// the backward recomputes each block instead of keeping its activations. Same gradients.
+    #[serde(default)]
+    pub gradient_checkpointing: bool,
     #[serde(default)]
     pub trainable: TrainableSection,
     #[serde(default)]

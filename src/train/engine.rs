@@ -8,7 +8,7 @@ use super::params::TrainParams;
 use super::seed::{self, mix};
 use super::step::MicroLoss;
 use crate::diffusion::{NoiseSource, Prediction, TrainingObjective};
-use crate::models::transformer::{DitInputs, Objective, Transformer};
+use crate::models::transformer::{DitInputs, GradSink, Objective, Transformer};
 use crate::models::vae::{to_dit_latents, AutoencoderKLCogVideoX, DiagonalGaussian};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
@@ -198,7 +198,8 @@ impl Engine<'_> {
         };
         let ids = Tensor::full(self.r.data.robot_id, bs, self.dev)?;
         let c = self.compute;
-        let out = dit.forward(&DitInputs {
+        let sink = (train && self.r.gradient_checkpointing).then(GradSink::new);
+        let inputs = DitInputs {
             hidden_states: &nb.video.to_dtype(c)?,
             image_latents: Some(&img.to_dtype(c)?),
             encoder_hidden_states: &text.to_dtype(c)?,
@@ -207,7 +208,11 @@ impl Engine<'_> {
             actions: Some(&nb.actions.to_dtype(c)?),
             robot_ids: Some(&ids),
             rope: None,
-        })?;
+        };
+        let out = match &sink {
+            Some(sink) => dit.forward_checkpointed(&inputs, sink)?,
+            None => dit.forward(&inputs)?,
+        };
         let action = out
             .action
             .ok_or_else(|| Error::msg("the DiT has no action head"))?;
@@ -220,6 +225,7 @@ impl Engine<'_> {
             video: mean_f64(&l.video)?,
             action: mean_f64(&l.action)?,
             total: l.total,
+            sink,
         })
     }
 }

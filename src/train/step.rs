@@ -6,6 +6,7 @@
 
 use super::dist::{bucket, GradReducer};
 use super::optim::{clip_grad_norm, global_norm, AdamW, GradAccum};
+use crate::models::transformer::GradSink;
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
 use std::time::Instant;
@@ -16,6 +17,20 @@ pub struct MicroLoss {
     pub total: Tensor,
     pub video: f64,
     pub action: f64,
+    /// Where checkpointed transformer blocks put their parameters' gradients during the
+    /// backward (`Transformer::forward_checkpointed`); None without checkpointing.
+    pub sink: Option<GradSink>,
+}
+
+impl MicroLoss {
+    pub fn new(total: Tensor, video: f64, action: f64) -> Self {
+        Self {
+            total,
+            video,
+            action,
+            sink: None,
+        }
+    }
 }
 
 /// How the step runs.
@@ -99,7 +114,10 @@ fn run(
         sums[0] += total;
         sums[1] += l.video;
         sums[2] += l.action;
-        let grads = l.total.backward()?;
+        let mut grads = l.total.backward()?;
+        if let Some(sink) = &l.sink {
+            sink.drain_into(&mut grads)?;
+        }
         acc.add(
             opt.vars()
                 .iter()
@@ -235,11 +253,7 @@ mod tests {
             calls += 1;
             let c = Tensor::new(&[coefs[j], coefs[j]], &dev)?;
             let total = (w.as_tensor() * c)?.sum_all()?;
-            Ok(MicroLoss {
-                video: 0.0,
-                action: 0.0,
-                total,
-            })
+            Ok(MicroLoss::new(total, 0.0, 0.0))
         })
         .unwrap();
         (out, w.as_tensor().to_vec1::<f32>().unwrap(), calls)
@@ -371,11 +385,7 @@ mod tests {
                 calls += 1;
                 let c = Tensor::new(&coefs[j], &dev)?;
                 let total = (w.as_tensor().sqr()? * c)?.sum_all()?;
-                Ok(MicroLoss {
-                    video: 0.0,
-                    action: 0.0,
-                    total,
-                })
+                Ok(MicroLoss::new(total, 0.0, 0.0))
             };
             let out = match reducer {
                 Some(r) => step_distributed(&mut opt, &o, r, micro),

@@ -9,7 +9,8 @@
 //!
 //! `model.rs` is the forward of the architecture diagram; each part it delegates to has its own
 //! file: `embeddings.rs` (time embedding, `CogVideoXPatchEmbed`), `action.rs` (action tokens),
-//! `block.rs` (`CogVideoXBlock`, attention mask), `norm.rs`, `head.rs` (output heads,
+//! `block.rs` (`CogVideoXBlock`, attention mask; `checkpoint.rs` runs one under activation
+//! checkpointing), `norm.rs`, `head.rs` (output heads,
 //! unpatchify), `rope.rs` / `sincos.rs` (positional tables, cached per grid by `grid_cache.rs`).
 //! `attention.rs` / `activation.rs` are the fused CPU kernels behind the switch in `fused.rs`,
 //! all differentiable: `flash.rs` (attention), `fused_norm.rs` (LayerNorm, QK-norm + RoPE) and
@@ -19,6 +20,7 @@ pub mod action;
 pub mod activation;
 pub mod attention;
 pub mod block;
+pub mod checkpoint;
 pub mod config;
 pub mod embeddings;
 pub mod flash;
@@ -37,6 +39,7 @@ pub mod rope;
 pub mod sincos;
 pub mod synthetic;
 
+pub use checkpoint::GradSink;
 pub use config::{AttentionMode, LoraConfig, Objective, RopeGrid, TransformerConfig};
 pub use inputs::{DitInputs, DitOutput};
 pub use load::{expected_shapes, load, LoadOptions};

@@ -3,6 +3,7 @@
 
 use super::action::ActionEmbed;
 use super::block::{Block, BlockContext, CausalMask, Layout};
+use super::checkpoint::{checkpointed_block, GradSink};
 use super::config::{AttentionMode, Objective, TransformerConfig};
 use super::embeddings::{PatchEmbed, TimeEmbedding};
 use super::grid_cache::{Grid, PerGrid};
@@ -137,6 +138,17 @@ impl Transformer {
 
     /// One denoiser call: returns the video and action v-predictions.
     pub fn forward(&self, inp: &DitInputs) -> Result<DitOutput> {
+        self.forward_with(inp, None)
+    }
+
+    /// [`Self::forward`] with every block under activation checkpointing (training): the
+    /// blocks' parameter gradients of the backward land in `sink`, to be added to the
+    /// backward's own (`GradSink::drain_into`).
+    pub fn forward_checkpointed(&self, inp: &DitInputs, sink: &GradSink) -> Result<DitOutput> {
+        self.forward_with(inp, Some(sink))
+    }
+
+    fn forward_with(&self, inp: &DitInputs, sink: Option<&GradSink>) -> Result<DitOutput> {
         let dt = self.dtype;
         let (x, lat) = inp.video(&self.cfg, dt)?;
         // 1. time embedding(s).
@@ -167,7 +179,10 @@ impl Transformer {
             mask: mask.as_deref(),
         };
         for blk in &self.blocks {
-            (h, e) = blk.forward(&h, &e, &ctx)?;
+            (h, e) = match sink {
+                Some(sink) => checkpointed_block(blk, &h, &e, &ctx, sink)?,
+                None => blk.forward(&h, &e, &ctx)?,
+            };
         }
         let h = self.norm_final.forward(&h)?;
         // 4. output heads and unpatchify.

@@ -225,11 +225,7 @@ pub fn train_vae(
             *samples += r.batch_size as u64;
             let noise = mix(&[r.seed, seed::STEP, s0 as u64, micro as u64]);
             let l = vae_loss(&vae, &x, r.loss, r.kl_weight, noise)?;
-            Ok(MicroLoss {
-                video: scalar(&l.recon)?,
-                action: scalar(&l.kl)?,
-                total: l.total,
-            })
+            Ok(MicroLoss::new(l.total, scalar(&l.recon)?, scalar(&l.kl)?))
         })?;
         drop(vae);
         train_s += t_step.elapsed().as_secs_f64();
