@@ -72,16 +72,21 @@ ROTATE_180 = True
 # push draw their goal as a 2 cm sphere, under 3 px at 64x64, which an 8x downsampling VAE drops:
 # it is drawn at the task's success radius instead (`reach_dist <= 0.05` in SawyerReachV3Env,
 # `TARGET_RADIUS = 0.05` in SawyerPushV3Env), so the marker is the region the hand or puck must
-# enter. Push's puck is textured dark red on the brown table; untextured it renders in its own pure
-# red (`objGeom`'s rgba).
+# enter. Push's puck is textured dark red on the brown table; untextured it renders in a flat colour.
+# The Sawyer arm is red, so reach's red goal and push's red puck vanish under it exactly when the
+# policy must judge how far off they are: both are recoloured away from the arm's hue.
 GOAL_MARKER_RADIUS = {"reach-v3": 0.05, "push-v3": 0.05}
+GOAL_MARKER_RGBA = {"reach-v3": (0.1, 0.9, 0.1, 1.0)}
 UNTEXTURED_GEOMS = {"push-v3": ["objGeom"]}
+GEOM_RGBA = {"push-v3": {"objGeom": (1.0, 0.85, 0.0, 1.0)}}
 
 # Meta-World's MT1 task lists (object/goal placements) are drawn from a seed: demos use seed
 # DEMO_SEED, the closed-loop evaluation EVAL_SEED, so evaluation placements are not the training
-# ones. Each MT1 benchmark holds MT1_TASKS placements.
+# ones. Settings of the policy (sampler steps, chunk execution) are chosen on DEV_SEED's placements,
+# never on EVAL_SEED's. Each MT1 benchmark holds MT1_TASKS placements.
 DEMO_SEED = 0
 EVAL_SEED = 1000
+DEV_SEED = 2000
 MT1_TASKS = 50
 
 # Env step = frame_skip 5 x timestep 2.5 ms = 12.5 ms -> 80 Hz simulation control (checked at run
@@ -140,7 +145,7 @@ def benchmark(task: str, seed: int):
 def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
     """The task's env rendering `size`x`size` RGB from `camera`, shadows and reflections off
     (cheap and deterministic on a software renderer), with the task's goal marker and puck drawn
-    as GOAL_MARKER_RADIUS and UNTEXTURED_GEOMS say."""
+    as GOAL_MARKER_RADIUS, GOAL_MARKER_RGBA, UNTEXTURED_GEOMS and GEOM_RGBA say."""
     env = mt1.train_classes[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
     m = env.model
     # No reflections, no shadow maps, no multisampling: set before the first render, which creates
@@ -160,8 +165,12 @@ def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
         m.cam_fovy[cam] = CAMERA_FOVY
     if task in GOAL_MARKER_RADIUS:
         m.site_size[ident(mujoco.mjtObj.mjOBJ_SITE, "goal"), 0] = GOAL_MARKER_RADIUS[task]
+    if task in GOAL_MARKER_RGBA:
+        m.site_rgba[ident(mujoco.mjtObj.mjOBJ_SITE, "goal")] = GOAL_MARKER_RGBA[task]
     for name in UNTEXTURED_GEOMS.get(task, []):
         m.geom_matid[ident(mujoco.mjtObj.mjOBJ_GEOM, name)] = -1
+    for name, rgba in GEOM_RGBA.get(task, {}).items():
+        m.geom_rgba[ident(mujoco.mjtObj.mjOBJ_GEOM, name)] = rgba
     if abs(1.0 / env.dt - ENV_HZ) > 1e-6:
         warnings.warn(f"{task}: env control rate is {1.0 / env.dt} Hz, not {ENV_HZ}")
     return env
@@ -170,7 +179,8 @@ def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
 def render_settings() -> dict:
     """What `make_env` changes in the rendering, as recorded beside demos and evaluation results."""
     return {"camera": CAMERA, "camera_shift": list(CAMERA_SHIFT), "camera_fovy": CAMERA_FOVY,
-            "goal_marker_radius": GOAL_MARKER_RADIUS, "untextured_geoms": UNTEXTURED_GEOMS}
+            "goal_marker_radius": GOAL_MARKER_RADIUS, "goal_marker_rgba": GOAL_MARKER_RGBA,
+            "untextured_geoms": UNTEXTURED_GEOMS, "geom_rgba": GEOM_RGBA}
 
 
 def reset(env, mt1, placement: int):

@@ -3,6 +3,7 @@
 Same tasks, camera, resolution, control rate and instructions as examples/metaworld/metaworld_demos.py
 (shared through examples/metaworld/metaworld_common.py); placements come from Meta-World's MT1 task list with
 seed EVAL_SEED (1000), not the demo seed, so no evaluated episode starts like a training one.
+`--placement-seed DEV_SEED` (2000) evaluates on the development placements instead, where settings are chosen.
 
     videovla serve --checkpoint RUN_DIR/step-N --unnorm-key metaworld_demo --port 8765 &
     venv/metaworld/bin/python examples/metaworld/metaworld_eval.py --port 8765 --episodes 10 --out eval/
@@ -219,6 +220,9 @@ def main():
                     help="which phrasing of each task's instruction (-1: cycle with the episode)")
     ap.add_argument("--size", type=int, default=C.IMAGE_SIZE, help="camera frame size (as the demos)")
     ap.add_argument("--seed", type=int, default=0, help="base of the per-request sampling seeds")
+    ap.add_argument("--placement-seed", type=int, default=C.EVAL_SEED,
+                    help=f"MT1 seed of the placements: {C.EVAL_SEED} (evaluation) or {C.DEV_SEED} (development, "
+                         f"where settings are chosen); never the demo seed {C.DEMO_SEED}")
     ap.add_argument("--out", default="metaworld_eval", help="output folder (results.json, videos/)")
     ap.add_argument("--videos-per-task", type=int, default=10, help="episodes per task saved as mp4")
     ap.add_argument("--video-scale", type=int, default=2, help="integer upscaling of the saved videos")
@@ -229,6 +233,8 @@ def main():
     ap.add_argument("--video-fps", type=float, default=C.CONTROL_HZ / 2,
                     help="frame rate of the saved videos (default: half the 40 Hz control rate, half speed)")
     args = ap.parse_args()
+    if args.placement_seed == C.DEMO_SEED:
+        ap.error(f"--placement-seed {C.DEMO_SEED} is the demo seed: its placements are the training data's")
     if args.execute_first < 1:
         ap.error("--execute-first must be >= 1")
 
@@ -248,12 +254,12 @@ def main():
         mean_action = np.asarray(stats[key]["action"]["mean"], np.float32)
     results = {"policy": args.policy, "tasks": {}, "execute_first": args.execute_first,
                "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, **C.render_settings(),
-               "image_size": args.size, "eval_seed": C.EVAL_SEED,
+               "image_size": args.size, "eval_seed": args.placement_seed,
                "server_metadata": {k: (v.tolist() if isinstance(v, np.ndarray) else v)
                                    for k, v in (policy.metadata if policy else {}).items()}}
     t_all = time.time()
     for task in args.tasks:
-        mt1 = C.benchmark(task, C.EVAL_SEED)
+        mt1 = C.benchmark(task, args.placement_seed)
         env = C.make_env(task, mt1, size=args.size)
         eps = []
         t0 = time.time()

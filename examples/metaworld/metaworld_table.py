@@ -74,6 +74,7 @@ def start_server(args, ckpt: str, log: pathlib.Path):
 def evaluate(args, name: str, out: pathlib.Path, extra: list[str]) -> dict:
     cmd = [sys.executable, str(HERE / "metaworld_eval.py"), "--episodes", str(args.episodes),
            "--execute-first", str(args.execute_first), "--max-steps", str(args.max_steps),
+           "--placement-seed", str(args.placement_seed),
            "--videos-per-task", str(args.videos_per_task), "--out", str(out), "--tasks", *args.tasks, *extra]
     print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
     subprocess.run(cmd, check=True)
@@ -146,6 +147,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=25, help="held-out placements per task")
     ap.add_argument("--execute-first", type=int, default=3)
     ap.add_argument("--max-steps", type=int, default=100)
+    ap.add_argument("--placement-seed", type=int, default=C.EVAL_SEED,
+                    help=f"MT1 seed of the placements ({C.DEV_SEED}: development, where settings are chosen)")
     ap.add_argument("--samples", type=int, default=1, help="chunks per request (>1: confidence and its AUROC)")
     ap.add_argument("--videos-per-task", type=int, default=2,
                     help="episodes per task saved as mp4 (and, with --imagine, imagined and measured)")
@@ -183,7 +186,7 @@ def main():
         r["checkpoint"] = ckpt
         rows.append(r)
     table = {"episodes_per_task": args.episodes, "execute_first": args.execute_first, "max_steps": args.max_steps,
-             "samples": args.samples, "eval_seed": C.EVAL_SEED, "rows": rows}
+             "samples": args.samples, "eval_seed": args.placement_seed, "rows": rows}
     (out / "table.json").write_text(json.dumps(table, indent=2))
     md = markdown(rows, args.tasks)
     (out / "table.md").write_text(md)

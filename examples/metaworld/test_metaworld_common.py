@@ -52,8 +52,22 @@ class Tasks(unittest.TestCase):
             self.assertGreaterEqual(len(phrasings), 2)
             self.assertEqual(C.instruction(task, 0), phrasings[0])
             self.assertEqual(C.instruction(task, len(phrasings)), phrasings[0])
-        self.assertNotEqual(C.DEMO_SEED, C.EVAL_SEED)
+        self.assertEqual(len({C.DEMO_SEED, C.EVAL_SEED, C.DEV_SEED}), 3)
         self.assertLessEqual(C.IMAGE_SIZE, 128)
+
+    def test_render_overrides_name_known_tasks_and_valid_colours(self):
+        colours = list(C.GOAL_MARKER_RGBA.items()) + [
+            (task, rgba) for task, geoms in C.GEOM_RGBA.items() for rgba in geoms.values()]
+        for task in [*C.GOAL_MARKER_RADIUS, *C.UNTEXTURED_GEOMS, *C.GEOM_RGBA, *C.GOAL_MARKER_RGBA]:
+            self.assertIn(task, C.TASKS)
+        for task, rgba in colours:
+            self.assertEqual(len(rgba), 4, task)
+            self.assertTrue(all(0.0 <= c <= 1.0 for c in rgba), (task, rgba))
+            # Not the Sawyer arm's red: red may not dominate both other channels.
+            self.assertFalse(rgba[0] > 2 * max(rgba[1], rgba[2]), (task, rgba))
+        settings = C.render_settings()
+        self.assertEqual(settings["goal_marker_rgba"], C.GOAL_MARKER_RGBA)
+        self.assertEqual(settings["geom_rgba"], C.GEOM_RGBA)
 
 
 if __name__ == "__main__":
