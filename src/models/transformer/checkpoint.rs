@@ -9,7 +9,7 @@
 
 use super::block::{Block, BlockContext, CausalMask, Layout};
 use super::rope::RopeTables;
-use crate::{Error, Result};
+use crate::Result;
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, CustomOp3, Layout as StorageLayout, Shape, Storage, Tensor, Var};
 use std::collections::HashMap;
@@ -62,18 +62,15 @@ fn poisoned() -> candle_core::Error {
     candle_core::Error::Msg("gradient sink lock poisoned by a panicking backward".into())
 }
 
-/// The block as a custom op; `out` is its forward result, computed without a graph.
-struct BlockCheckpoint {
+/// One block with what every call of it shares.
+struct BlockCall {
     block: Block,
     layout: Layout,
     rope: Option<RopeTables>,
     mask: Option<CausalMask>,
-    has_action_temb: bool,
-    out: Tensor,
-    sink: GradSink,
 }
 
-impl BlockCheckpoint {
+impl BlockCall {
     /// `[text | hidden]` -> the same after the block, with a graph when the inputs are variables.
     fn run(&self, x: &Tensor, temb: &Tensor, action_temb: Option<&Tensor>) -> Result<Tensor> {
         let l = self.layout.text;
@@ -90,6 +87,14 @@ impl BlockCheckpoint {
             .forward(&x.narrow(1, l, n)?, &x.narrow(1, 0, l)?, &ctx)?;
         Ok(Tensor::cat(&[&e, &h], 1)?)
     }
+}
+
+/// The block as a custom op; `out` is its forward result, computed without keeping a graph.
+struct BlockCheckpoint {
+    call: BlockCall,
+    has_action_temb: bool,
+    out: Tensor,
+    sink: GradSink,
 }
 
 impl CustomOp3 for BlockCheckpoint {
@@ -145,10 +150,17 @@ impl CustomOp3 for BlockCheckpoint {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let xv = Var::from_tensor(&x.detach())?;
         let tv = Var::from_tensor(&temb.detach())?;
-        let av = Var::from_tensor(&action_temb.detach())?;
-        let at = self.has_action_temb.then(|| av.as_tensor());
+        let av = match self.has_action_temb {
+            true => Some(Var::from_tensor(&action_temb.detach())?),
+            false => None,
+        };
         let out = self
-            .run(xv.as_tensor(), tv.as_tensor(), at)
+            .call
+            .run(
+                xv.as_tensor(),
+                tv.as_tensor(),
+                av.as_ref().map(Var::as_tensor),
+            )
             .map_err(|e| candle_core::Error::Msg(format!("block checkpoint recompute: {e}")))?;
         let mut grads = (out * grad.detach())?.sum_all()?.backward()?;
         // A leaf's gradient keeps the graph that computed it (candle detaches only inner nodes'):
@@ -156,11 +168,7 @@ impl CustomOp3 for BlockCheckpoint {
         let mut take = |t: &Tensor| grads.remove(t).map(|g| g.detach());
         let gx = take(xv.as_tensor());
         let gt = take(tv.as_tensor());
-        let ga = if self.has_action_temb {
-            take(av.as_tensor())
-        } else {
-            None
-        };
+        let ga = av.as_ref().and_then(|v| take(v.as_tensor()));
         let ids: Vec<_> = grads.get_ids().copied().collect();
         for id in ids {
             if let Some(g) = grads.get_id(id) {
@@ -182,25 +190,22 @@ pub fn checkpointed_block(
 ) -> Result<(Tensor, Tensor)> {
     let l = ctx.layout.text;
     let x = Tensor::cat(&[e, h], 1)?.contiguous()?;
-    let mut op = BlockCheckpoint {
+    let call = BlockCall {
         block: block.clone(),
         layout: ctx.layout,
         rope: ctx.rope.cloned(),
         mask: ctx.mask.cloned(),
+    };
+    let at = ctx.action_temb.map(Tensor::detach);
+    let out = call
+        .run(&x.detach(), &ctx.temb.detach(), at.as_ref())?
+        .detach();
+    let op = BlockCheckpoint {
+        call,
         has_action_temb: ctx.action_temb.is_some(),
-        out: x.clone(),
+        out,
         sink: sink.clone(),
     };
-    let temb = ctx.temb.detach();
-    let at = ctx.action_temb.map(Tensor::detach);
-    op.out = op.run(&x.detach(), &temb, at.as_ref())?.detach();
-    if op.out.dims() != x.dims() {
-        return Err(Error::msg(format!(
-            "block checkpoint: output {:?} for input {:?}",
-            op.out.dims(),
-            x.dims()
-        )));
-    }
     let third = ctx.action_temb.unwrap_or(ctx.temb);
     let y = x.apply_op3(ctx.temb, third, op)?;
     let n = y.dim(1)? - l;
