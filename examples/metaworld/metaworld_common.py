@@ -84,6 +84,19 @@ GEOM_RGBA = {"push-v3": {"objGeom": (1.0, 0.85, 0.0, 1.0)}}
 # DEMO_SEED, the closed-loop evaluation EVAL_SEED, so evaluation placements are not the training
 # ones. Settings of the policy (sampler steps, chunk execution) are chosen on DEV_SEED's placements,
 # never on EVAL_SEED's. Each MT1 benchmark holds MT1_TASKS placements.
+# Drop shadows (opt-in, `--drop-shadows` of the recorder and the evaluation; both must agree): flat
+# discs drawn on the table straight below the hand, reach's goal and push's puck, as a light from
+# above would cast them. From one camera a goal off in depth looks the same as a near one; its
+# shadow on the table says where it is, and the hand's shadow says where the hand is. Push's disc
+# also shows the 2 cm puck, which the arm hides from above. Scene markers only: nothing in the
+# physics or the rewards changes. Per task: (what, disc radius in m, RGBA); `hand` is the gripper's
+# centre, `goal` the task's target, anything else a body name.
+DROP_SHADOWS = {
+    "reach-v3": [("hand", 0.025, (0.12, 0.08, 0.05, 1.0)), ("goal", 0.05, (0.0, 0.4, 0.0, 1.0))],
+    "push-v3": [("hand", 0.025, (0.12, 0.08, 0.05, 1.0)), ("obj", 0.035, (1.0, 0.85, 0.0, 1.0))],
+}
+TABLE_TOP_Z = 0.0
+
 DEMO_SEED = 0
 EVAL_SEED = 1000
 DEV_SEED = 2000
@@ -142,11 +155,13 @@ def benchmark(task: str, seed: int):
     return metaworld.MT1(task, seed=seed)
 
 
-def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
+def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA, drop_shadows: bool = False):
     """The task's env rendering `size`x`size` RGB from `camera`, shadows and reflections off
     (cheap and deterministic on a software renderer), with the task's goal marker and puck drawn
-    as GOAL_MARKER_RADIUS, GOAL_MARKER_RGBA, UNTEXTURED_GEOMS and GEOM_RGBA say."""
+    as GOAL_MARKER_RADIUS, GOAL_MARKER_RGBA, UNTEXTURED_GEOMS and GEOM_RGBA say, and with
+    `drop_shadows` the discs of DROP_SHADOWS drawn by `render`."""
     env = mt1.train_classes[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
+    env.videovla_drop_shadows = DROP_SHADOWS.get(task, []) if drop_shadows else []
     m = env.model
     # No reflections, no shadow maps, no multisampling: set before the first render, which creates
     # the GL context from these values.
@@ -176,11 +191,12 @@ def make_env(task: str, mt1, size: int = IMAGE_SIZE, camera: str = CAMERA):
     return env
 
 
-def render_settings() -> dict:
+def render_settings(drop_shadows: bool = False) -> dict:
     """What `make_env` changes in the rendering, as recorded beside demos and evaluation results."""
     return {"camera": CAMERA, "camera_shift": list(CAMERA_SHIFT), "camera_fovy": CAMERA_FOVY,
             "goal_marker_radius": GOAL_MARKER_RADIUS, "goal_marker_rgba": GOAL_MARKER_RGBA,
-            "untextured_geoms": UNTEXTURED_GEOMS, "geom_rgba": GEOM_RGBA}
+            "untextured_geoms": UNTEXTURED_GEOMS, "geom_rgba": GEOM_RGBA,
+            "drop_shadows": DROP_SHADOWS if drop_shadows else {}}
 
 
 def reset(env, mt1, placement: int):
@@ -204,8 +220,36 @@ def step(env, a4, repeat: int = ACTION_REPEAT):
     return obs, float(reward), success, trunc, n
 
 
+def shadow_position(env, what: str) -> np.ndarray:
+    """World position of a DROP_SHADOWS entry: the gripper's centre, the task's goal, or a body."""
+    if what == "hand":
+        return np.asarray(env.tcp_center)
+    if what == "goal":
+        return np.asarray(env._target_pos)
+    return np.asarray(env.data.body(what).xpos)
+
+
+def shadow_discs(env) -> list[dict]:
+    """The drop-shadow discs of `env`'s current state (`make_env(drop_shadows=True)`): a 1 mm flat
+    cylinder on the table straight below each DROP_SHADOWS entry, as (size, pos, rgba)."""
+    discs = []
+    for what, radius, rgba in getattr(env, "videovla_drop_shadows", []):
+        p = shadow_position(env, what)
+        discs.append({"size": np.array([radius, radius, 0.0005]),
+                      "pos": np.array([p[0], p[1], TABLE_TOP_Z + 0.0008]), "rgba": np.asarray(rgba, float)})
+    return discs
+
+
 def render(env) -> np.ndarray:
     """The current camera frame, uint8 [H, W, 3], upright."""
+    discs = shadow_discs(env)
+    if discs:
+        import mujoco
+
+        # gymnasium's offscreen viewer draws the markers added since its last frame, then forgets them.
+        viewer = env.mujoco_renderer._get_viewer("rgb_array")
+        for d in discs:
+            viewer.add_marker(type=mujoco.mjtGeom.mjGEOM_CYLINDER, **d)
     img = env.render()
     if ROTATE_180:
         img = img[::-1, ::-1]

@@ -15,7 +15,10 @@ Two stages, one per venv (Meta-World's numpy pin and TensorFlow's differ):
         --out assets/demo-data --data-python venv/data/bin/python
 
 Only successful expert episodes enter the dataset (failures are counted in the success rate and
-dropped). Per task, the first --train-episodes successes go to split `train` and the next
+dropped). With --action-noise, the first --noise-episodes `train` episodes of each task execute the
+expert's action plus Gaussian noise on xyz (held for --noise-hold steps) while storing the expert's
+clean action as the label (DART, Laskey et al. 2017): the data then shows how the expert recovers
+from the small drifts a learned policy makes. `val` episodes are always clean. Per task, the first --train-episodes successes go to split `train` and the next
 --val-episodes to split `val` (held out). Action convention: see examples/metaworld/metaworld_common.py.
 """
 
@@ -42,10 +45,35 @@ SPLITS = ("train", "val")
 
 
 # ----------------------------------------------------------------------------------------- record
-def record_episode(env, mt1, task, placement, policy, args, ep_dir: pathlib.Path, instr: str):
+class ExecutionNoise:
+    """The executed action of a noise-injected demo: the expert's xyz plus a Gaussian offset of std
+    `sigma` (Meta-World units), redrawn every `hold` steps and clipped to the action space; the
+    gripper is left alone. The draws come from one stream per (task, placement), so an episode's
+    noise does not depend on what was recorded before it."""
+
+    def __init__(self, sigma: float, hold: int, task_index: int, placement: int, seed: int):
+        if sigma < 0 or hold < 1:
+            raise ValueError(f"noise std must be >= 0 and hold >= 1, got {sigma} and {hold}")
+        self.sigma, self.hold = float(sigma), int(hold)
+        self.rng = np.random.default_rng([seed, task_index, placement])
+        self.offset = np.zeros(3)
+
+    def __call__(self, t: int, a4: np.ndarray) -> np.ndarray:
+        out = np.array(a4, np.float32, copy=True)
+        if self.sigma == 0.0:
+            return out
+        if t % self.hold == 0:
+            self.offset = self.rng.normal(0.0, self.sigma, 3)
+        out[:3] = np.clip(out[:3] + self.offset, -1.0, 1.0)
+        return out
+
+
+def record_episode(env, mt1, task, placement, policy, args, ep_dir: pathlib.Path, instr: str,
+                   noise: float = 0.0):
     """One expert rollout from MT1 placement `placement`. Step t stores the frame and state seen
     before action t; the action is applied for ACTION_REPEAT env steps. Stops `post_success` steps
-    after the first success, or at `max_steps`."""
+    after the first success, or at `max_steps`. With `noise` > 0 the executed xyz is the expert's
+    plus N(0, noise^2), redrawn every `args.noise_hold` steps; the stored label stays the expert's."""
     import metaworld_common as C
     from PIL import Image
 
@@ -54,15 +82,18 @@ def record_episode(env, mt1, task, placement, policy, args, ep_dir: pathlib.Path
     actions, actions_mw, states, rewards, successes = [], [], [], [], []
     success_step = -1
     t = 0
+    perturb = ExecutionNoise(noise, args.noise_hold, list(C.TASKS).index(task), placement, C.DEMO_SEED)
     while t < args.max_steps:
         frame = C.render(env)
         Image.fromarray(frame).save(ep_dir / f"frame_{t:04d}.jpg", format="JPEG", quality=args.jpeg_quality)
         a4 = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
         a7 = C.mw_to_vla(a4)
         states.append(C.proprio(obs))
+        executed = perturb(t, C.vla_to_mw(a7))
         # Execute the stored action (through the 7-D round trip, exact) for ACTION_REPEAT env steps.
-        obs, reward, success, trunc, _ = C.step(env, C.vla_to_mw(a7))
+        obs, reward, success, trunc, _ = C.step(env, executed)
         actions.append(a7)
+        # The expert's action, the label's source (the executed one differs by the noise, if any).
         actions_mw.append(a4)
         rewards.append(reward)
         successes.append(success)
@@ -82,7 +113,7 @@ def record_episode(env, mt1, task, placement, policy, args, ep_dir: pathlib.Path
         step_success=np.asarray(successes, bool),
     )
     meta = {"task": task, "placement": int(placement), "instruction": instr, "success": success_step >= 0,
-            "success_step": int(success_step), "num_steps": t}
+            "success_step": int(success_step), "num_steps": t, "action_noise": noise}
     (ep_dir / "episode.json").write_text(json.dumps(meta))
     return meta
 
@@ -95,16 +126,17 @@ def cmd_record(args):
     if raw.exists():
         shutil.rmtree(raw)
     raw.mkdir(parents=True)
-    summary = {"tasks": {}, **C.render_settings(), "image_size": args.size, "control_hz": C.CONTROL_HZ,
+    summary = {"tasks": {}, **C.render_settings(args.drop_shadows), "image_size": args.size, "control_hz": C.CONTROL_HZ,
                "action_repeat": C.ACTION_REPEAT, "seed": C.DEMO_SEED, "jpeg_quality": args.jpeg_quality, "post_success": args.post_success,
-               "max_steps": args.max_steps}
+               "max_steps": args.max_steps, "action_noise": args.action_noise, "noise_hold": args.noise_hold,
+               "noise_episodes": args.noise_episodes}
     want = args.train_episodes + args.val_episodes
     for task in args.tasks:
         mt1 = C.benchmark(task, C.DEMO_SEED)
-        env = C.make_env(task, mt1, size=args.size)
+        env = C.make_env(task, mt1, size=args.size, drop_shadows=args.drop_shadows)
         policy = C.expert(task)
         kept = {s: [] for s in SPLITS}
-        attempts, successes, t0 = 0, 0, time.time()
+        attempts, successes, noisy_failures, t0 = 0, 0, 0, time.time()
         placement = 0
         while len(kept["train"]) + len(kept["val"]) < want:
             if placement >= C.MT1_TASKS:
@@ -113,7 +145,15 @@ def cmd_record(args):
             idx = len(kept[split])
             ep_dir = raw / split / task / f"ep_{idx:03d}"
             instr = C.instruction(task, idx)
-            meta = record_episode(env, mt1, task, placement, policy, args, ep_dir, instr)
+            noisy = split == "train" and idx < args.noise_episodes
+            meta = record_episode(env, mt1, task, placement, policy, args, ep_dir, instr,
+                                  args.action_noise if noisy else 0.0)
+            if noisy and not meta["success"]:
+                # The noise, not the expert, failed: the placement is recorded clean instead, so the
+                # splits keep the placements of a clean recording.
+                noisy_failures += 1
+                shutil.rmtree(ep_dir)
+                meta = record_episode(env, mt1, task, placement, policy, args, ep_dir, instr)
             attempts += 1
             if meta["success"]:
                 successes += 1
@@ -123,16 +163,18 @@ def cmd_record(args):
             placement += 1
         env.close()
         steps = [m["num_steps"] for s in SPLITS for m in kept[s]]
+        noisy = [m for m in kept["train"] if m["action_noise"] > 0]
         summary["tasks"][task] = {
             "attempts": attempts, "successes": successes, "success_rate": successes / attempts,
             "train": len(kept["train"]), "val": len(kept["val"]),
             "val_placements": [m["placement"] for m in kept["val"]],
             "mean_steps": float(np.mean(steps)), "mean_success_step": float(np.mean(
                 [m["success_step"] for s in SPLITS for m in kept[s]])),
+            "noisy_train": len(noisy), "noisy_failures": noisy_failures,
             "instructions": C.TASKS[task][1], "seconds": round(time.time() - t0, 1),
         }
         print(f"{task:26s} expert success {successes}/{attempts} = {successes / attempts:.0%}  "
-              f"kept train {len(kept['train'])} val {len(kept['val'])}  mean length {np.mean(steps):.1f} steps  "
+              f"kept train {len(kept['train'])} ({len(noisy)} noisy, {noisy_failures} noisy failed) val {len(kept['val'])}  mean length {np.mean(steps):.1f} steps  "
               f"({time.time() - t0:.0f} s)", flush=True)
     (raw / "summary.json").write_text(json.dumps(summary, indent=2))
 
@@ -165,7 +207,8 @@ def _builder(tfds, raw: pathlib.Path, summary: dict):
                 "action": f.Tensor(shape=(7,), dtype=np.float32,
                                    doc="[dx,dy,dz (Meta-World units: 1 = 1 cm per env step, applied for "
                                        f"{summary['action_repeat']} env steps), 0,0,0, gripper 1=open 0=closed]"),
-                "action_metaworld": f.Tensor(shape=(4,), dtype=np.float32, doc="executed 4-D action"),
+                "action_metaworld": f.Tensor(shape=(4,), dtype=np.float32,
+                                             doc="the expert's 4-D action (executed unless recorded with noise)"),
                 "language_instruction": f.Text(),
                 "reward": f.Scalar(dtype=np.float32, doc="Meta-World v2 reward of the last env step"),
                 "discount": f.Scalar(dtype=np.float32),
@@ -273,6 +316,13 @@ def parse():
         p.add_argument("--jpeg-quality", type=int, default=80, help="JPEG quality of the stored frames")
         p.add_argument("--post-success", type=int, default=5, help="steps recorded after the first success")
         p.add_argument("--max-steps", type=int, default=200, help="step cap per episode")
+        p.add_argument("--drop-shadows", action="store_true",
+                       help="draw DROP_SHADOWS (metaworld_common.py); the evaluation must pass it too")
+        p.add_argument("--action-noise", type=float, default=0.0,
+                       help="std of the Gaussian added to the executed xyz action (Meta-World units; 0 = none)")
+        p.add_argument("--noise-hold", type=int, default=3, help="steps each noise draw is held for")
+        p.add_argument("--noise-episodes", type=int, default=None,
+                       help="train episodes per task recorded with noise (default: all, when --action-noise > 0)")
 
     def write_opts(p):
         p.add_argument("--out", required=True, help="data dir; the dataset goes to OUT/metaworld_demo/1.0.0")
@@ -296,6 +346,10 @@ if __name__ == "__main__":
 
         args.tasks = args.tasks or C.DEFAULT_TASKS
         args.size = args.size or C.IMAGE_SIZE
+        if args.action_noise < 0 or args.noise_hold < 1:
+            raise SystemExit(f"--action-noise must be >= 0 and --noise-hold >= 1, got {args.action_noise}, {args.noise_hold}")
+        if args.noise_episodes is None:
+            args.noise_episodes = args.train_episodes if args.action_noise > 0 else 0
         cmd_record(args)
     if args.cmd == "write":
         cmd_write(args)

@@ -220,6 +220,8 @@ def main():
                     help="which phrasing of each task's instruction (-1: cycle with the episode)")
     ap.add_argument("--size", type=int, default=C.IMAGE_SIZE, help="camera frame size (as the demos)")
     ap.add_argument("--seed", type=int, default=0, help="base of the per-request sampling seeds")
+    ap.add_argument("--drop-shadows", action="store_true",
+                    help="draw DROP_SHADOWS (metaworld_common.py), as demos recorded with --drop-shadows show")
     ap.add_argument("--placement-seed", type=int, default=C.EVAL_SEED,
                     help=f"MT1 seed of the placements: {C.EVAL_SEED} (evaluation) or {C.DEV_SEED} (development, "
                          f"where settings are chosen); never the demo seed {C.DEMO_SEED}")
@@ -253,14 +255,14 @@ def main():
             ap.error(f"--unnorm-key must name one of {list(stats)}")
         mean_action = np.asarray(stats[key]["action"]["mean"], np.float32)
     results = {"policy": args.policy, "tasks": {}, "execute_first": args.execute_first,
-               "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, **C.render_settings(),
+               "max_steps": args.max_steps, "action_repeat": C.ACTION_REPEAT, **C.render_settings(args.drop_shadows),
                "image_size": args.size, "eval_seed": args.placement_seed,
                "server_metadata": {k: (v.tolist() if isinstance(v, np.ndarray) else v)
                                    for k, v in (policy.metadata if policy else {}).items()}}
     t_all = time.time()
     for task in args.tasks:
         mt1 = C.benchmark(task, args.placement_seed)
-        env = C.make_env(task, mt1, size=args.size)
+        env = C.make_env(task, mt1, size=args.size, drop_shadows=args.drop_shadows)
         eps = []
         t0 = time.time()
         for e in range(args.episodes):

@@ -74,7 +74,7 @@ def start_server(args, ckpt: str, log: pathlib.Path):
 def evaluate(args, name: str, out: pathlib.Path, extra: list[str]) -> dict:
     cmd = [sys.executable, str(HERE / "metaworld_eval.py"), "--episodes", str(args.episodes),
            "--execute-first", str(args.execute_first), "--max-steps", str(args.max_steps),
-           "--placement-seed", str(args.placement_seed),
+           "--placement-seed", str(args.placement_seed), *(["--drop-shadows"] if args.drop_shadows else []),
            "--videos-per-task", str(args.videos_per_task), "--out", str(out), "--tasks", *args.tasks, *extra]
     print(f"== {name}: {' '.join(cmd[2:])}", flush=True)
     subprocess.run(cmd, check=True)
@@ -149,6 +149,7 @@ def main():
     ap.add_argument("--max-steps", type=int, default=100)
     ap.add_argument("--placement-seed", type=int, default=C.EVAL_SEED,
                     help=f"MT1 seed of the placements ({C.DEV_SEED}: development, where settings are chosen)")
+    ap.add_argument("--drop-shadows", action="store_true", help="render DROP_SHADOWS (for demos recorded with them)")
     ap.add_argument("--samples", type=int, default=1, help="chunks per request (>1: confidence and its AUROC)")
     ap.add_argument("--videos-per-task", type=int, default=2,
                     help="episodes per task saved as mp4 (and, with --imagine, imagined and measured)")

@@ -69,6 +69,36 @@ class Tasks(unittest.TestCase):
         self.assertEqual(settings["goal_marker_rgba"], C.GOAL_MARKER_RGBA)
         self.assertEqual(settings["geom_rgba"], C.GEOM_RGBA)
 
+    def test_drop_shadows_lie_on_the_table_below_what_casts_them(self):
+        for task, entries in C.DROP_SHADOWS.items():
+            self.assertIn(task, C.TASKS)
+            for what, radius, rgba in entries:
+                self.assertTrue(0.0 < radius <= 0.06, (task, what, radius))
+                self.assertEqual(len(rgba), 4)
+                self.assertTrue(all(0.0 <= c <= 1.0 for c in rgba), (task, rgba))
+
+        class Body:
+            xpos = np.array([0.05, 0.7, 0.02])
+
+        class Env:
+            tcp_center = np.array([0.1, 0.6, 0.25])
+            _target_pos = np.array([-0.1, 0.85, 0.3])
+            data = type("Data", (), {"body": staticmethod(lambda name: Body)})
+
+        env = Env()
+        self.assertEqual(C.shadow_discs(env), [], "no discs unless make_env asked for them")
+        env.videovla_drop_shadows = C.DROP_SHADOWS["reach-v3"] + C.DROP_SHADOWS["push-v3"]
+        discs = C.shadow_discs(env)
+        below = [env.tcp_center, env._target_pos, env.tcp_center, Body.xpos]
+        self.assertEqual(len(discs), len(below))
+        for d, (what, radius, rgba), p in zip(discs, env.videovla_drop_shadows, below):
+            np.testing.assert_allclose(d["pos"][:2], p[:2])
+            self.assertTrue(C.TABLE_TOP_Z < d["pos"][2] < C.TABLE_TOP_Z + 0.002, "on the table top")
+            np.testing.assert_allclose(d["size"], [radius, radius, 0.0005])
+            np.testing.assert_allclose(d["rgba"], rgba)
+        self.assertEqual(C.render_settings()["drop_shadows"], {})
+        self.assertEqual(C.render_settings(True)["drop_shadows"], C.DROP_SHADOWS)
+
 
 if __name__ == "__main__":
     unittest.main()
