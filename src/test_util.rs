@@ -1,7 +1,8 @@
 //! Helpers shared by the unit tests (compiled only for `cargo test`).
 
-use crate::models::transformer::{RopeGrid, TransformerConfig};
-use candle_core::{DType, Tensor};
+use crate::models::transformer::{expected_shapes, RopeGrid, Transformer, TransformerConfig};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Init, VarBuilder, VarMap};
 
 /// max |a - b| over all elements, both taken to f32 first.
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -58,4 +59,20 @@ pub fn tiny_transformer(actions: usize) -> TransformerConfig {
         rope_grid: RopeGrid::Integer,
         ..Default::default()
     }
+}
+
+/// A VarMap-backed DiT of `cfg` with every tensor drawn from N(0, 0.3²) (so nothing hides behind
+/// zeros), and its VarMap for gradients.
+pub fn random_transformer(cfg: &TransformerConfig) -> (Transformer, VarMap) {
+    let vm = VarMap::new();
+    for (name, shape) in expected_shapes(cfg) {
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: 0.3,
+        };
+        vm.get(shape.as_slice(), &name, init, DType::F32, &Device::Cpu)
+            .unwrap();
+    }
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    (Transformer::new(cfg, vb).unwrap(), vm)
 }

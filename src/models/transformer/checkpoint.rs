@@ -215,12 +215,9 @@ pub fn checkpointed_block(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::models::transformer::{
-        expected_shapes, AttentionMode, DitInputs, Transformer, TransformerConfig,
-    };
-    use crate::test_util::{rel_l2, tiny_transformer};
-    use candle_core::{DType, Device};
-    use candle_nn::{Init, VarBuilder, VarMap};
+    use crate::models::transformer::{AttentionMode, DitInputs, TransformerConfig};
+    use crate::test_util::{random_transformer, rel_l2, tiny_transformer};
+    use candle_core::Device;
 
     /// Every parameter's and the input's gradient through checkpointed blocks equals the plain
     /// backward's, for both attention modes and with the action tokens' own timestep.
@@ -236,16 +233,7 @@ mod tests {
                 attention,
                 ..tiny_transformer(3)
             };
-            let vm = VarMap::new();
-            for (name, shape) in expected_shapes(&cfg) {
-                let init = Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.3,
-                };
-                vm.get(shape.as_slice(), &name, init, DType::F32, &dev)
-                    .unwrap();
-            }
-            let m = Transformer::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+            let (m, vm) = random_transformer(&cfg);
             let r = |s: &[usize]| Tensor::randn(0f32, 1.0, s, &dev).unwrap();
             let x = Var::from_tensor(&r(&[2, 2, 4, 6, 6])).unwrap();
             let (img, txt, a) = (r(&[2, 2, 4, 6, 6]), r(&[2, 5, 12]), r(&[2, 3, 7]));

@@ -264,30 +264,10 @@ impl Transformer {
 mod tests {
     use super::*;
     use crate::models::transformer::load::expected_shapes;
-    use candle_nn::{Init, VarMap};
+    use candle_nn::VarMap;
 
+    use crate::test_util::random_transformer as build;
     use crate::test_util::tiny_transformer as tiny;
-
-    /// Random VarMap-backed model (every tensor random, so nothing hides behind zeros).
-    fn build(cfg: &TransformerConfig) -> (Transformer, VarMap) {
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        // Register with a random init first so every parameter is non-trivial.
-        for (name, shape) in expected_shapes(cfg) {
-            vm.get(
-                shape.as_slice(),
-                &name,
-                Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.3,
-                },
-                DType::F32,
-                &Device::Cpu,
-            )
-            .unwrap();
-        }
-        (Transformer::new(cfg, vb).unwrap(), vm)
-    }
 
     struct Io {
         x: Tensor,
