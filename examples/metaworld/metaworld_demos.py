@@ -15,11 +15,14 @@ Two stages, one per venv (Meta-World's numpy pin and TensorFlow's differ):
         --out assets/demo-data --data-python venv/data/bin/python
 
 Only successful expert episodes enter the dataset (failures are counted in the success rate and
-dropped). With --action-noise, the first --noise-episodes `train` episodes of each task execute the
-expert's action plus Gaussian noise on xyz (held for --noise-hold steps) while storing the expert's
-clean action as the label (DART, Laskey et al. 2017): the data then shows how the expert recovers
-from the small drifts a learned policy makes. `val` episodes are always clean. Per task, the first --train-episodes successes go to split `train` and the next
+dropped). Per task, the first --train-episodes successes go to split `train` and the next
 --val-episodes to split `val` (held out). Action convention: see examples/metaworld/metaworld_common.py.
+
+With --action-noise, the first --noise-episodes `train` episodes of each task execute the expert's
+action plus Gaussian noise on xyz (held for --noise-hold steps) while storing the expert's clean
+action as the label (DART, Laskey et al. 2017): the data then shows how the expert recovers from
+the small drifts a learned policy makes. `val` episodes are always clean. With --drop-shadows the
+frames show metaworld_common.DROP_SHADOWS (the evaluation must then pass it too).
 """
 
 from __future__ import annotations
@@ -72,8 +75,8 @@ def record_episode(env, mt1, task, placement, policy, args, ep_dir: pathlib.Path
                    noise: float = 0.0):
     """One expert rollout from MT1 placement `placement`. Step t stores the frame and state seen
     before action t; the action is applied for ACTION_REPEAT env steps. Stops `post_success` steps
-    after the first success, or at `max_steps`. With `noise` > 0 the executed xyz is the expert's
-    plus N(0, noise^2), redrawn every `args.noise_hold` steps; the stored label stays the expert's."""
+    after the first success, or at `max_steps`. With `noise` > 0 the executed action is perturbed
+    by `ExecutionNoise`; the stored label stays the expert's."""
     import metaworld_common as C
     from PIL import Image
 
@@ -89,9 +92,9 @@ def record_episode(env, mt1, task, placement, policy, args, ep_dir: pathlib.Path
         a4 = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
         a7 = C.mw_to_vla(a4)
         states.append(C.proprio(obs))
-        executed = perturb(t, C.vla_to_mw(a7))
-        # Execute the stored action (through the 7-D round trip, exact) for ACTION_REPEAT env steps.
-        obs, reward, success, trunc, _ = C.step(env, executed)
+        # Execute the stored action (through the 7-D round trip, exact), plus the noise if any, for
+        # ACTION_REPEAT env steps.
+        obs, reward, success, trunc, _ = C.step(env, perturb(t, C.vla_to_mw(a7)))
         actions.append(a7)
         # The expert's action, the label's source (the executed one differs by the noise, if any).
         actions_mw.append(a4)
@@ -174,7 +177,8 @@ def cmd_record(args):
             "instructions": C.TASKS[task][1], "seconds": round(time.time() - t0, 1),
         }
         print(f"{task:26s} expert success {successes}/{attempts} = {successes / attempts:.0%}  "
-              f"kept train {len(kept['train'])} ({len(noisy)} noisy, {noisy_failures} noisy failed) val {len(kept['val'])}  mean length {np.mean(steps):.1f} steps  "
+              f"kept train {len(kept['train'])} ({len(noisy)} noisy, {noisy_failures} noisy failed) "
+              f"val {len(kept['val'])}  mean length {np.mean(steps):.1f} steps  "
               f"({time.time() - t0:.0f} s)", flush=True)
     (raw / "summary.json").write_text(json.dumps(summary, indent=2))
 
@@ -346,8 +350,10 @@ if __name__ == "__main__":
 
         args.tasks = args.tasks or C.DEFAULT_TASKS
         args.size = args.size or C.IMAGE_SIZE
-        if args.action_noise < 0 or args.noise_hold < 1:
-            raise SystemExit(f"--action-noise must be >= 0 and --noise-hold >= 1, got {args.action_noise}, {args.noise_hold}")
+        try:  # refuse bad noise settings before `record` replaces --raw
+            ExecutionNoise(args.action_noise, args.noise_hold, 0, 0, C.DEMO_SEED)
+        except ValueError as e:
+            raise SystemExit(f"--action-noise / --noise-hold: {e}")
         if args.noise_episodes is None:
             args.noise_episodes = args.train_episodes if args.action_noise > 0 else 0
         cmd_record(args)
