@@ -278,6 +278,32 @@ fn memoised_latents_reproduce_encoding_every_time() {
     assert_eq!(encode, memo, "the memoised run trains on other latents");
 }
 
+/// Micro-batches built ahead on the prefetch thread train exactly like batches built inside
+/// the step: same losses, same weights, with accumulation and the latent memo on.
+#[test]
+fn prefetched_batches_train_like_batches_built_in_the_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run_with = |name: &str, prefetch: usize| {
+        let run = tmp.path().join(name);
+        let mut s = sets();
+        s.extend([
+            "max_steps=6".into(),
+            "checkpoint.every=6".into(),
+            "data.memo_latents=100000".into(),
+            format!("data.prefetch={prefetch}"),
+        ]);
+        train_here(&run, &s, false, None).unwrap();
+        (losses(&run), weights(&run, 6))
+    };
+    let (inline, w_inline) = run_with("inline", 0);
+    assert_eq!(inline.len(), 6, "{inline:?}");
+    for depth in [1, 3] {
+        let (ahead, w_ahead) = run_with(&format!("ahead{depth}"), depth);
+        assert_eq!(ahead, inline, "prefetch {depth}: other losses");
+        assert!(w_ahead == w_inline, "prefetch {depth}: other weights");
+    }
+}
+
 /// The recipe's `gradient_checkpointing` reaches the step: the same run with and without it
 /// takes the same first loss (the forward is unchanged) and keeps within f32 rounding after.
 #[test]

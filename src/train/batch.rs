@@ -12,8 +12,16 @@ pub struct Batch {
     /// `[F, 3, H, W]` frames in [-1, 1] per sample: `None` for a window built without them (the
     /// trainer holds its latents) and for every sample of the latent cache.
     pub frames: Vec<Option<Tensor>>,
-    /// `[B, 2C, F', h, w]` cached VAE posterior moments (mean, then log-variance; unscaled).
+    /// `[B, 2C, F', h, w]` VAE posterior moments of the video (mean, then log-variance;
+    /// unscaled): stored in the latent cache, or attached ahead of the step by
+    /// `Engine::attach_moments`; `None` until then.
     pub moments: Option<Tensor>,
+    /// `[B, 2C, 1, h, w]` moments of each observation (pixel frame 0) encoded on its own, as
+    /// the release encodes the image condition; attached as `moments`. Never set for the latent
+    /// cache, whose observation is the first latent frame of `moments`.
+    pub obs_moments: Option<Tensor>,
+    /// Samples of the latent cache (no pixels, no observation encoding of their own).
+    pub cached: bool,
     pub actions: Tensor,
     pub text: Tensor,
     /// (dataset, episode, start step) per sample: the key of the latent memo.
@@ -44,6 +52,8 @@ impl Batch {
         Ok(Self {
             frames,
             moments: None,
+            obs_moments: None,
+            cached: false,
             actions: Tensor::stack(&actions, 0)?,
             text: text.embed(&instructions)?.to_device(dev)?,
             keys: windows
@@ -64,6 +74,8 @@ impl Batch {
         Ok(Self {
             frames: vec![None; samples.len()],
             moments: Some(Tensor::stack(&moments, 0)?.to_device(dev)?),
+            obs_moments: None,
+            cached: true,
             actions: Tensor::stack(&actions, 0)?.to_device(dev)?,
             text: Tensor::stack(&text, 0)?.to_device(dev)?,
             keys: samples

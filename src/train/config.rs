@@ -191,6 +191,15 @@ pub struct DataSection {
     /// window and norm stats must match the recipe. Validation stays on the fly.
     #[serde(default)]
     pub latent_cache: Option<PathBuf>,
+    /// Training micro-batches built ahead of the step on a background thread (windows, text
+    /// embeddings and VAE moments), so the data overlaps the DiT's compute; 0 = built when the
+    /// step needs them. The values are the same either way.
+    #[serde(default = "default_prefetch")]
+    pub prefetch: usize,
+}
+
+fn default_prefetch() -> usize {
+    1
 }
 
 /// Which latent of the VAE posterior the trainer uses.

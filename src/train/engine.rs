@@ -69,8 +69,8 @@ impl Engine<'_> {
         })
     }
 
-    /// Posterior draw (`data.vae_posterior`) x scaling of cached moments `[B, 2C, F, h, w]`, as
-    /// `[B, F, C, h, w]`: the rule of [`Self::encode_video`] without the encoder.
+    /// Posterior draw (`data.vae_posterior`) x scaling of moments `[B, 2C, F, h, w]`, as
+    /// `[B, F, C, h, w]`: the DiT's clean video latents.
     fn scaled_draw(&self, moments: &Tensor, seed: u64) -> Result<Tensor> {
         let post = DiagonalGaussian::from_moments(moments)?;
         Ok(to_dit_latents(
@@ -102,21 +102,21 @@ impl Engine<'_> {
         Ok(m)
     }
 
-    /// The posterior of `frames_of` each window's `[1, F, 3, H, W]` frames, its moments memoised
-    /// per window in `memo`; a window's frames are read only on a memo miss.
-    fn posterior(
+    /// The moments `[B, 2C, F', h, w]` of `frames_of` each window's `[1, F, 3, H, W]` frames,
+    /// memoised per window in `memo`; a window's frames are read only on a memo miss.
+    fn batch_moments(
         &self,
         memo: &Mutex<HashMap<WindowKey, Tensor>>,
         b: &Batch,
         frames_of: impl Fn(Tensor) -> candle_core::Result<Tensor>,
-    ) -> Result<DiagonalGaussian> {
+    ) -> Result<Tensor> {
         let ms = b
             .keys
             .iter()
             .enumerate()
             .map(|(i, key)| self.moments(memo, key, || Ok(frames_of(b.window_frames(i)?)?)))
             .collect::<Result<Vec<_>>>()?;
-        Ok(DiagonalGaussian::from_moments(&Tensor::cat(&ms, 0)?)?)
+        Ok(Tensor::cat(&ms, 0)?)
     }
 
     /// Whether the loss of window `key` reads its pixels: not once both its memos hold it and
@@ -127,21 +127,54 @@ impl Engine<'_> {
             || !self.obs_memo.lock().expect("memo lock").contains_key(key)
     }
 
-    /// Posterior draw (`data.vae_posterior`) x scaling of each window's frames, `[B, F', C, h,
-    /// w]`; the draw is fresh from `seed`.
-    fn encode_video(&self, b: &Batch, seed: u64) -> Result<Tensor> {
-        let post = self.posterior(&self.memo, b, Ok)?;
-        Ok(to_dit_latents(
-            &self.draw(&post, seed)?,
-            self.r.config.vae.scaling_factor,
-        )?)
+    /// Whether a `train` loss encodes each observation afresh (pixel noise on it).
+    fn observation_noise(&self, train: bool) -> bool {
+        train && self.r.objective.augment_observation
     }
 
-    /// Posterior sample x scaling of each window's observation (pixel frame 0), `[B, 1, C, h,
-    /// w]`, as [`Self::encode`] of the batch's first frames (the release encodes the image
-    /// condition on its own and samples it), with the moments memoised per window.
-    fn encode_observation(&self, b: &Batch, seed: u64) -> Result<Tensor> {
-        let post = self.posterior(&self.obs_memo, b, |f| f.narrow(1, 0, 1))?;
+    /// Attaches what the frozen encoder gives `b` (from the memo, or encoded on a miss): the
+    /// video moments, and the observation's unless a `train` loss puts pixel noise on it. The
+    /// trainer's prefetch runs this ahead of the step; the loss computes whatever is still
+    /// missing the same way, so the values do not depend on who ran it.
+    pub fn attach_moments(&self, b: &mut Batch, train: bool) -> Result<()> {
+        if b.moments.is_none() {
+            b.moments = Some(self.batch_moments(&self.memo, b, Ok)?);
+        }
+        if b.obs_moments.is_none() && !b.cached && !self.observation_noise(train) {
+            b.obs_moments = Some(self.batch_moments(&self.obs_memo, b, |f| f.narrow(1, 0, 1))?);
+        }
+        Ok(())
+    }
+
+    /// The image condition's clean latents `[B, 1, C, h, w]`: a posterior sample x scaling of
+    /// each observation, as [`Self::encode`] of the batch's first frames (the release encodes
+    /// the image condition on its own and samples it, `video` moments unused); for the latent
+    /// cache, a draw of the first latent frame of `video`; with pixel noise (`train` and
+    /// `augment_observation`), the noised frames encoded afresh.
+    fn observation_latents(
+        &self,
+        b: &Batch,
+        video: &Tensor,
+        train: bool,
+        noise: &mut NoiseSource,
+        seed: u64,
+    ) -> Result<Tensor> {
+        if b.cached {
+            // The causal VAE's first latent frame depends on pixel frame 0 alone, so it is the
+            // observation's latent; pixel noise (`augment_observation`) cannot apply to it.
+            return self.scaled_draw(&video.narrow(2, 0, 1)?, seed);
+        }
+        if self.observation_noise(train) {
+            // Pixel noise on the observation makes every encoding new: no memo then.
+            let obs = b.frames()?.narrow(1, 0, 1)?;
+            let obs = self.objective.augment_observation(&obs, noise)?;
+            return self.encode(&obs, seed);
+        }
+        let m = match &b.obs_moments {
+            Some(m) => m.clone(),
+            None => self.batch_moments(&self.obs_memo, b, |f| f.narrow(1, 0, 1))?,
+        };
+        let post = DiagonalGaussian::from_moments(&m)?;
         Ok(to_dit_latents(
             &post.sample(seed)?,
             self.r.config.vae.scaling_factor,
@@ -154,10 +187,12 @@ impl Engine<'_> {
         let mut noise = NoiseSource::seeded(seed);
         let bs = b.actions.dim(0)?;
         let frames_needed = self.latent_frames();
-        let mut x0 = match &b.moments {
-            Some(m) => self.scaled_draw(m, mix(&[seed, seed::POSTERIOR, 0]))?,
-            None => self.encode_video(b, mix(&[seed, seed::POSTERIOR, 0]))?,
+        let video = match &b.moments {
+            Some(m) => m.clone(),
+            None => self.batch_moments(&self.memo, b, Ok)?,
         };
+        // Posterior draw (`data.vae_posterior`) x scaling, fresh from the seed.
+        let mut x0 = self.scaled_draw(&video, mix(&[seed, seed::POSTERIOR, 0]))?;
         if x0.dim(1)? > frames_needed {
             x0 = x0.narrow(1, 0, frames_needed)?;
         }
@@ -166,18 +201,8 @@ impl Engine<'_> {
         } else {
             b.text.clone()
         };
-        let img = match &b.moments {
-            // The causal VAE's first latent frame depends on pixel frame 0 alone, so it is the
-            // observation's latent; pixel noise (`augment_observation`) cannot apply to it.
-            Some(m) => self.scaled_draw(&m.narrow(2, 0, 1)?, mix(&[seed, seed::POSTERIOR, 1]))?,
-            // Pixel noise on the observation makes every encoding new: no memo then.
-            None if train && self.r.objective.augment_observation => {
-                let obs = b.frames()?.narrow(1, 0, 1)?;
-                let obs = self.objective.augment_observation(&obs, &mut noise)?;
-                self.encode(&obs, mix(&[seed, seed::POSTERIOR, 1]))?
-            }
-            None => self.encode_observation(b, mix(&[seed, seed::POSTERIOR, 1]))?,
-        };
+        let img_seed = mix(&[seed, seed::POSTERIOR, 1]);
+        let img = self.observation_latents(b, &video, train, &mut noise, img_seed)?;
         let img = if train {
             self.objective
                 .image_condition(&img, frames_needed, &mut noise)?

@@ -1,7 +1,7 @@
 //! `videovla train`: the training loop (`trainer`) as a pipeline of small parts — the recipe
 //! (`config`), the datasets and their split (`datasets`, `split`), training windows
 //! (`source`: on the fly or from the latent cache, `latent_source`), lazily encoded
-//! instructions (`text`), batches (`batch`), the objective (`engine`), one optimiser step
+//! instructions (`text`), batches (`batch`) built ahead of the step (`prefetch`), the objective (`engine`), one optimiser step
 //! (`step`, shared with `videovla bench train`), validation (`eval`), trainable/frozen
 //! parameters (`params`), AdamW + clipping + accumulation (`optim`), the LR schedule (`lr`),
 //! atomic checkpoints (`checkpoint`), `metrics.jsonl` (`metrics`) with its TensorBoard twin
@@ -23,6 +23,7 @@ pub mod metrics;
 pub mod optim;
 pub mod params;
 pub mod plot;
+pub mod prefetch;
 pub mod seed;
 pub mod setup;
 pub mod source;

@@ -27,7 +27,7 @@ pub fn all_pixels(_: &str, _: usize, _: usize) -> bool {
 }
 
 /// A seeded stream of training batches.
-pub trait WindowSource {
+pub trait WindowSource: Send {
     /// The batch of stream samples `first .. first + n`, frames only where `pixels` says.
     fn batch(
         &mut self,

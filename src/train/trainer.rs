@@ -32,6 +32,7 @@ use super::metrics::{progress_bar, Interval, MetricsLog, ValRecord};
 use super::optim::{AdamW, AdamWParams};
 use super::params::TrainParams;
 use super::plot::write_run_plot;
+use super::prefetch::Feed;
 use super::seed::{self, mix};
 use super::setup::{self, Components};
 use super::source::{all_pixels, OnTheFly, WindowSource};
@@ -44,6 +45,8 @@ use crate::{Error, Result};
 use candle_core::{DType, Device};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard};
 use std::time::Instant;
 
 /// How to run (not part of the recipe).
@@ -176,6 +179,11 @@ fn report_latent_scale(engine: &Engine, data: &mut Datasets) -> Result<()> {
     Ok(())
 }
 
+/// `m`'s value; a thread that panicked holding it has already failed the run.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// Runs (or resumes) a training run in this process alone.
 pub fn train(recipe: TrainConfig, overrides: &[String], o: &TrainOptions) -> Result<TrainSummary> {
     train_on(recipe, overrides, o, None)
@@ -301,132 +309,155 @@ pub fn train_on(
     let mut last_ckpt = resume_from.clone();
     let elapsed0 = state.elapsed_s;
     let name = r.name.clone().unwrap_or_else(|| "run".into());
-    let undecoded = std::cell::Cell::new(0u64);
-    while state.step < r.max_steps {
-        let step = state.step;
-        let lr = super::lr::lr_at(r.optimizer.lr, &r.schedule, step, r.max_steps);
-        let dit = engine.model()?;
-        let opts = StepOptions {
-            lr,
-            grad_accum: r.grad_accum,
-            clip: r.clip_grad_norm,
-        };
-        let first = state.samples_drawn;
-        let samples = &mut state.samples_drawn;
-        let draw = |micro| {
-            let mine = shard.samples(*samples, r.batch_size);
+    let undecoded = AtomicU64::new(0);
+    let (data, text) = (Mutex::new(data), Mutex::new(text));
+    let stride = shard.stride(r.batch_size);
+    std::thread::scope(|sc| -> Result<()> {
+        // Micro-batch at stream position `at`: its windows (pixels only where the memo lacks
+        // them), instructions embedded, the encoder's moments attached.
+        let produce = |at| {
+            let mine = shard.samples(at, r.batch_size);
             let pixels = |d: &str, e, t| {
                 let need = engine.needs_pixels(&(d.to_string(), e, t));
-                undecoded.set(undecoded.get() + u64::from(!need));
+                undecoded.fetch_add(u64::from(!need), Ordering::Relaxed);
                 need
             };
-            let b = source.batch(&mut data, &mut text, mine.start, r.batch_size, dev, &pixels)?;
-            *samples += shard.stride(r.batch_size);
-            engine.loss(&dit, &b, shard.step_seed(r.seed, step, micro), true)
+            let mut b = source.batch(
+                &mut lock(&data),
+                &mut lock(&text),
+                mine.start,
+                r.batch_size,
+                dev,
+                &pixels,
+            )?;
+            engine.attach_moments(&mut b, true)?;
+            Ok(b)
         };
-        let outcome = match ranks {
-            None => step::step(&mut opt, &opts, draw)?,
-            Some(red) => {
-                let out = step::step_distributed(&mut opt, &opts, red, draw)?;
-                // Ranks may stop at different micro-batches of a skipped step: the stream
-                // advances by the whole step on every rank.
-                state.samples_drawn = first + shard.stride(r.batch_size) * r.grad_accum as u64;
-                out
-            }
-        };
-        drop(dit);
-        state.step += 1;
-        let s = state.step;
-        let applied = step::tally(
-            outcome,
-            s,
-            &mut state.consecutive_nonfinite,
-            &mut state.skipped_nonfinite,
-            r.max_consecutive_nonfinite,
-            &bar,
-            || {
-                Some(
-                    last_ckpt
-                        .as_ref()
-                        .map_or("no checkpoint was written".into(), |p| {
-                            format!("the latest checkpoint is {}", p.display())
-                        }),
-                )
-            },
-        )?;
-        if let Some(st) = applied {
-            state.interval.add(&st);
-            last_loss = Some(st.loss);
-        }
-        interval_samples += job_batch;
-        bar.inc(1);
-        if s % r.log_every == 0 || s == r.max_steps {
-            let mut rec = state.interval.take(s, lr, state.skipped_nonfinite);
-            rec.samples_per_s =
-                interval_samples as f64 / interval_t.elapsed().as_secs_f64().max(1e-9);
-            rec.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
-            let msg = format!(
-                "loss {:.4} (video {:.4} action {:.4}) lr {:.2e} |g| {:.3} {:.2} samples/s",
-                rec.loss, rec.video_loss, rec.action_loss, lr, rec.grad_norm, rec.samples_per_s
-            );
-            if let Some(log) = &log {
-                if o.progress {
-                    bar.set_message(msg);
-                } else {
-                    tracing::info!("step {s}: {msg}");
-                }
-                log.append(&rec)?;
-            }
-            interval_t = Instant::now();
-            interval_samples = 0;
-        }
-        let val_every = r.validation.every > 0 && s % r.validation.every == 0;
-        if let (Some(v), true) = (&validation, val_every || s == r.max_steps) {
+        let mut feed = Feed::start(sc, r.data.prefetch, state.samples_drawn, stride, produce);
+        while state.step < r.max_steps {
+            let step = state.step;
+            let lr = super::lr::lr_at(r.optimizer.lr, &r.schedule, step, r.max_steps);
             let dit = engine.model()?;
-            let v = v
-                .run(&engine, &dit, &data, &mut text, s)
-                .map_err(|e| Error::msg(format!("step {s}: validation: {e}")))?;
-            bar.suspend(|| {
-                tracing::info!(
-                    "step {s}: val loss {:.4} (video {:.4} action {:.4}); open-loop action MSE {} vs mean-action baseline {}",
-                    v.val_loss,
-                    v.val_video_loss,
-                    v.val_action_loss,
-                    v.open_loop_mse.map_or("-".into(), |x| format!("{x:.5}")),
-                    v.mean_action_mse.map_or("-".into(), |x| format!("{x:.5}")),
-                )
-            });
-            if let Some(log) = &log {
-                log.append(&v)?;
-            }
-            last_val = Some(v);
-        }
-        if s % r.checkpoint.every == 0 || s == r.max_steps {
-            if state.consecutive_nonfinite > 0 {
-                bar.suspend(|| tracing::warn!("step {s}: no checkpoint after a non-finite step"));
-                continue;
-            }
-            let Some(log) = &log else {
-                // Rank 0 writes this checkpoint.
-                last_ckpt = Some(run_dir.join(checkpoint::step_dir_name(s)));
-                continue;
+            let opts = StepOptions {
+                lr,
+                grad_accum: r.grad_accum,
+                clip: r.clip_grad_norm,
             };
-            state.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
-            let model = engine.params.state_dict()?;
-            let data_ref = CheckpointData {
-                config_json: config_json.clone(),
-                model: &model,
-                optimizer: &opt,
-                norm_stats: &data.stats,
-                state: &state,
+            let first = state.samples_drawn;
+            let samples = &mut state.samples_drawn;
+            let draw = |micro| {
+                let b = feed.take(*samples)?;
+                *samples += shard.stride(r.batch_size);
+                engine.loss(&dit, &b, shard.step_seed(r.seed, step, micro), true)
             };
-            let keep = r.checkpoint.keep_last;
-            let dir = checkpoint::save(run_dir, &data_ref, keep, o.fault.as_ref())?;
-            write_run_plot(run_dir, log, &name)?;
-            bar.suspend(|| tracing::info!("checkpoint {}", dir.display()));
-            last_ckpt = Some(dir);
+            let outcome = match ranks {
+                None => step::step(&mut opt, &opts, draw)?,
+                Some(red) => {
+                    let out = step::step_distributed(&mut opt, &opts, red, draw)?;
+                    // Ranks may stop at different micro-batches of a skipped step: the stream
+                    // advances by the whole step on every rank.
+                    state.samples_drawn = first + shard.stride(r.batch_size) * r.grad_accum as u64;
+                    out
+                }
+            };
+            drop(dit);
+            state.step += 1;
+            let s = state.step;
+            let applied = step::tally(
+                outcome,
+                s,
+                &mut state.consecutive_nonfinite,
+                &mut state.skipped_nonfinite,
+                r.max_consecutive_nonfinite,
+                &bar,
+                || {
+                    Some(
+                        last_ckpt
+                            .as_ref()
+                            .map_or("no checkpoint was written".into(), |p| {
+                                format!("the latest checkpoint is {}", p.display())
+                            }),
+                    )
+                },
+            )?;
+            if let Some(st) = applied {
+                state.interval.add(&st);
+                last_loss = Some(st.loss);
+            }
+            interval_samples += job_batch;
+            bar.inc(1);
+            if s % r.log_every == 0 || s == r.max_steps {
+                let mut rec = state.interval.take(s, lr, state.skipped_nonfinite);
+                rec.samples_per_s =
+                    interval_samples as f64 / interval_t.elapsed().as_secs_f64().max(1e-9);
+                rec.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
+                let msg = format!(
+                    "loss {:.4} (video {:.4} action {:.4}) lr {:.2e} |g| {:.3} {:.2} samples/s",
+                    rec.loss, rec.video_loss, rec.action_loss, lr, rec.grad_norm, rec.samples_per_s
+                );
+                if let Some(log) = &log {
+                    if o.progress {
+                        bar.set_message(msg);
+                    } else {
+                        tracing::info!("step {s}: {msg}");
+                    }
+                    log.append(&rec)?;
+                }
+                interval_t = Instant::now();
+                interval_samples = 0;
+            }
+            let val_every = r.validation.every > 0 && s % r.validation.every == 0;
+            if let (Some(v), true) = (&validation, val_every || s == r.max_steps) {
+                let dit = engine.model()?;
+                let v = v
+                    .run(&engine, &dit, &lock(&data), &mut lock(&text), s)
+                    .map_err(|e| Error::msg(format!("step {s}: validation: {e}")))?;
+                bar.suspend(|| {
+                        tracing::info!(
+                            "step {s}: val loss {:.4} (video {:.4} action {:.4}); open-loop action MSE {} vs mean-action baseline {}",
+                            v.val_loss,
+                            v.val_video_loss,
+                            v.val_action_loss,
+                            v.open_loop_mse.map_or("-".into(), |x| format!("{x:.5}")),
+                            v.mean_action_mse.map_or("-".into(), |x| format!("{x:.5}")),
+                        )
+                    });
+                if let Some(log) = &log {
+                    log.append(&v)?;
+                }
+                last_val = Some(v);
+            }
+            if s % r.checkpoint.every == 0 || s == r.max_steps {
+                if state.consecutive_nonfinite > 0 {
+                    bar.suspend(|| {
+                        tracing::warn!("step {s}: no checkpoint after a non-finite step")
+                    });
+                    continue;
+                }
+                let Some(log) = &log else {
+                    // Rank 0 writes this checkpoint.
+                    last_ckpt = Some(run_dir.join(checkpoint::step_dir_name(s)));
+                    continue;
+                };
+                state.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
+                let model = engine.params.state_dict()?;
+                let stats = lock(&data).stats.clone();
+                let data_ref = CheckpointData {
+                    config_json: config_json.clone(),
+                    model: &model,
+                    optimizer: &opt,
+                    norm_stats: &stats,
+                    state: &state,
+                };
+                let keep = r.checkpoint.keep_last;
+                let dir = checkpoint::save(run_dir, &data_ref, keep, o.fault.as_ref())?;
+                write_run_plot(run_dir, log, &name)?;
+                bar.suspend(|| tracing::info!("checkpoint {}", dir.display()));
+                last_ckpt = Some(dir);
+            }
         }
-    }
+        Ok(())
+    })?;
     bar.finish_and_clear();
     let checkpoint = last_ckpt.ok_or_else(|| Error::msg("no checkpoint was written"))?;
     Ok(TrainSummary {
@@ -438,6 +469,6 @@ pub fn train_on(
         trainable_params: n_train,
         frozen_params: n_frozen,
         skipped_nonfinite: state.skipped_nonfinite,
-        windows_undecoded: undecoded.get(),
+        windows_undecoded: undecoded.into_inner(),
     })
 }

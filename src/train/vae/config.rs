@@ -103,6 +103,7 @@ impl VaeDataSection {
             text_cache: None,
             augment: self.augment.clone(),
             latent_cache: None,
+            prefetch: 0,
         }
     }
 
