@@ -132,16 +132,30 @@ impl Engine<'_> {
         train && self.r.objective.augment_observation
     }
 
+    /// The video moments of `b`: attached ahead, or from the memo / the encoder now.
+    fn video_moments(&self, b: &Batch) -> Result<Tensor> {
+        match &b.moments {
+            Some(m) => Ok(m.clone()),
+            None => self.batch_moments(&self.memo, b, Ok),
+        }
+    }
+
+    /// The observations' (pixel frame 0) moments of `b`, as [`Self::video_moments`].
+    fn observation_moments(&self, b: &Batch) -> Result<Tensor> {
+        match &b.obs_moments {
+            Some(m) => Ok(m.clone()),
+            None => self.batch_moments(&self.obs_memo, b, |f| f.narrow(1, 0, 1)),
+        }
+    }
+
     /// Attaches what the frozen encoder gives `b` (from the memo, or encoded on a miss): the
     /// video moments, and the observation's unless a `train` loss puts pixel noise on it. The
     /// trainer's prefetch runs this ahead of the step; the loss computes whatever is still
     /// missing the same way, so the values do not depend on who ran it.
     pub fn attach_moments(&self, b: &mut Batch, train: bool) -> Result<()> {
-        if b.moments.is_none() {
-            b.moments = Some(self.batch_moments(&self.memo, b, Ok)?);
-        }
-        if b.obs_moments.is_none() && !b.cached && !self.observation_noise(train) {
-            b.obs_moments = Some(self.batch_moments(&self.obs_memo, b, |f| f.narrow(1, 0, 1))?);
+        b.moments = Some(self.video_moments(b)?);
+        if !b.cached && !self.observation_noise(train) {
+            b.obs_moments = Some(self.observation_moments(b)?);
         }
         Ok(())
     }
@@ -170,11 +184,7 @@ impl Engine<'_> {
             let obs = self.objective.augment_observation(&obs, noise)?;
             return self.encode(&obs, seed);
         }
-        let m = match &b.obs_moments {
-            Some(m) => m.clone(),
-            None => self.batch_moments(&self.obs_memo, b, |f| f.narrow(1, 0, 1))?,
-        };
-        let post = DiagonalGaussian::from_moments(&m)?;
+        let post = DiagonalGaussian::from_moments(&self.observation_moments(b)?)?;
         Ok(to_dit_latents(
             &post.sample(seed)?,
             self.r.config.vae.scaling_factor,
@@ -187,10 +197,7 @@ impl Engine<'_> {
         let mut noise = NoiseSource::seeded(seed);
         let bs = b.actions.dim(0)?;
         let frames_needed = self.latent_frames();
-        let video = match &b.moments {
-            Some(m) => m.clone(),
-            None => self.batch_moments(&self.memo, b, Ok)?,
-        };
+        let video = self.video_moments(b)?;
         // Posterior draw (`data.vae_posterior`) x scaling, fresh from the seed.
         let mut x0 = self.scaled_draw(&video, mix(&[seed, seed::POSTERIOR, 0]))?;
         if x0.dim(1)? > frames_needed {

@@ -320,6 +320,32 @@ pub fn read_records<T: DeserializeOwned, V: DeserializeOwned>(
     Ok((t, v))
 }
 
+/// Samples per second over each logging interval.
+pub struct Throughput {
+    since: std::time::Instant,
+    samples: usize,
+}
+
+impl Throughput {
+    pub fn start() -> Self {
+        Self {
+            since: std::time::Instant::now(),
+            samples: 0,
+        }
+    }
+
+    pub fn add(&mut self, samples: usize) {
+        self.samples += samples;
+    }
+
+    /// The rate since the previous call (or the start); the next interval starts now.
+    pub fn take_rate(&mut self) -> f64 {
+        let rate = self.samples as f64 / self.since.elapsed().as_secs_f64().max(1e-9);
+        *self = Self::start();
+        rate
+    }
+}
+
 /// The training loops' progress bar (hidden when `show` is false), at step `pos` of `len`.
 pub fn progress_bar(show: bool, len: usize, pos: usize) -> indicatif::ProgressBar {
     let bar = if show {

@@ -28,7 +28,7 @@ use super::dist::{GradReducer, Shard};
 use super::engine::{mean_f64, scalar, Engine};
 use super::eval::Validation;
 use super::latent_source::{self, ComponentDirs};
-use super::metrics::{progress_bar, Interval, MetricsLog, ValRecord};
+use super::metrics::{progress_bar, Interval, MetricsLog, Throughput, ValRecord};
 use super::optim::{AdamW, AdamWParams};
 use super::params::TrainParams;
 use super::plot::write_run_plot;
@@ -39,6 +39,7 @@ use super::source::{all_pixels, OnTheFly, WindowSource};
 use super::step::{self, StepOptions};
 use super::text::TextEmbeddings;
 use crate::bundle::NORM_STATS_FILE;
+use crate::data::stats::NormStats;
 use crate::diffusion::TimestepSampling;
 use crate::models::vae::{AutoencoderKLCogVideoX, VaeParts};
 use crate::{Error, Result};
@@ -179,6 +180,54 @@ fn report_latent_scale(engine: &Engine, data: &mut Datasets) -> Result<()> {
     Ok(())
 }
 
+/// Validates the model at step `s` and logs the summary line above the bar.
+fn validate(
+    engine: &Engine,
+    v: &Validation,
+    data: &Datasets,
+    text: &mut TextEmbeddings,
+    s: usize,
+    bar: &indicatif::ProgressBar,
+) -> Result<ValRecord> {
+    let dit = engine.model()?;
+    let v = v
+        .run(engine, &dit, data, text, s)
+        .map_err(|e| Error::msg(format!("step {s}: validation: {e}")))?;
+    bar.suspend(|| {
+        tracing::info!(
+            "step {s}: val loss {:.4} (video {:.4} action {:.4}); open-loop action MSE {} vs \
+             mean-action baseline {}",
+            v.val_loss,
+            v.val_video_loss,
+            v.val_action_loss,
+            v.open_loop_mse.map_or("-".into(), |x| format!("{x:.5}")),
+            v.mean_action_mse.map_or("-".into(), |x| format!("{x:.5}")),
+        )
+    });
+    Ok(v)
+}
+
+/// Writes the checkpoint of `state.step` atomically (pruning to `checkpoint.keep_last`).
+fn save_checkpoint(
+    engine: &Engine,
+    opt: &AdamW,
+    norm_stats: &NormStats,
+    state: &TrainerState,
+    config_json: &str,
+    o: &TrainOptions,
+) -> Result<PathBuf> {
+    let model = engine.params.state_dict()?;
+    let data = CheckpointData {
+        config_json: config_json.to_string(),
+        model: &model,
+        optimizer: opt,
+        norm_stats,
+        state,
+    };
+    let keep = engine.r.checkpoint.keep_last;
+    checkpoint::save(&o.run_dir, &data, keep, o.fault.as_ref())
+}
+
 /// `m`'s value; a thread that panicked holding it has already failed the run.
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -302,8 +351,7 @@ pub fn train_on(
     };
 
     let bar = progress_bar(o.progress && lead, r.max_steps, state.step);
-    let mut interval_t = Instant::now();
-    let mut interval_samples = 0usize;
+    let mut throughput = Throughput::start();
     let mut last_loss = None;
     let mut last_val = None;
     let mut last_ckpt = resume_from.clone();
@@ -337,6 +385,8 @@ pub fn train_on(
         while state.step < r.max_steps {
             let step = state.step;
             let lr = super::lr::lr_at(r.optimizer.lr, &r.schedule, step, r.max_steps);
+            // Rebuilt every step: under a bf16 compute dtype the model holds casts of the f32
+            // masters that AdamW has just updated.
             let dit = engine.model()?;
             let opts = StepOptions {
                 lr,
@@ -384,12 +434,11 @@ pub fn train_on(
                 state.interval.add(&st);
                 last_loss = Some(st.loss);
             }
-            interval_samples += job_batch;
+            throughput.add(job_batch);
             bar.inc(1);
             if s % r.log_every == 0 || s == r.max_steps {
                 let mut rec = state.interval.take(s, lr, state.skipped_nonfinite);
-                rec.samples_per_s =
-                    interval_samples as f64 / interval_t.elapsed().as_secs_f64().max(1e-9);
+                rec.samples_per_s = throughput.take_rate();
                 rec.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
                 let msg = format!(
                     "loss {:.4} (video {:.4} action {:.4}) lr {:.2e} |g| {:.3} {:.2} samples/s",
@@ -403,25 +452,10 @@ pub fn train_on(
                     }
                     log.append(&rec)?;
                 }
-                interval_t = Instant::now();
-                interval_samples = 0;
             }
             let val_every = r.validation.every > 0 && s % r.validation.every == 0;
             if let (Some(v), true) = (&validation, val_every || s == r.max_steps) {
-                let dit = engine.model()?;
-                let v = v
-                    .run(&engine, &dit, &lock(&data), &mut lock(&text), s)
-                    .map_err(|e| Error::msg(format!("step {s}: validation: {e}")))?;
-                bar.suspend(|| {
-                        tracing::info!(
-                            "step {s}: val loss {:.4} (video {:.4} action {:.4}); open-loop action MSE {} vs mean-action baseline {}",
-                            v.val_loss,
-                            v.val_video_loss,
-                            v.val_action_loss,
-                            v.open_loop_mse.map_or("-".into(), |x| format!("{x:.5}")),
-                            v.mean_action_mse.map_or("-".into(), |x| format!("{x:.5}")),
-                        )
-                    });
+                let v = validate(&engine, v, &lock(&data), &mut lock(&text), s, &bar)?;
                 if let Some(log) = &log {
                     log.append(&v)?;
                 }
@@ -440,17 +474,8 @@ pub fn train_on(
                     continue;
                 };
                 state.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
-                let model = engine.params.state_dict()?;
                 let stats = lock(&data).stats.clone();
-                let data_ref = CheckpointData {
-                    config_json: config_json.clone(),
-                    model: &model,
-                    optimizer: &opt,
-                    norm_stats: &stats,
-                    state: &state,
-                };
-                let keep = r.checkpoint.keep_last;
-                let dir = checkpoint::save(run_dir, &data_ref, keep, o.fault.as_ref())?;
+                let dir = save_checkpoint(&engine, &opt, &stats, &state, &config_json, o)?;
                 write_run_plot(run_dir, log, &name)?;
                 bar.suspend(|| tracing::info!("checkpoint {}", dir.display()));
                 last_ckpt = Some(dir);

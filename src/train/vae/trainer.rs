@@ -15,7 +15,7 @@ use super::plot::{write_vae_plots, VaeTrainRecord};
 use crate::train::checkpoint::{latest, remove_stale_temps, FaultHook, OPTIMIZER_FILE};
 use crate::train::datasets::Datasets;
 use crate::train::engine::scalar;
-use crate::train::metrics::{progress_bar, Interval, MetricsLog};
+use crate::train::metrics::{progress_bar, Interval, MetricsLog, Throughput};
 use crate::train::optim::{AdamW, AdamWParams};
 use crate::train::seed::{self, mix};
 use crate::train::source::{all_pixels, OnTheFly};
@@ -202,7 +202,7 @@ pub fn train_vae(
         augment: r.data.augment.clone(),
     };
     let bar = progress_bar(o.progress, r.max_steps, state.step);
-    let (mut interval_t, mut interval_samples) = (Instant::now(), 0usize);
+    let mut throughput = Throughput::start();
     let (mut train_s, steps0) = (0f64, state.step);
     let mut last_loss = None;
     let mut last_val = None;
@@ -244,12 +244,11 @@ pub fn train_vae(
             state.interval.add(&st);
             last_loss = Some(st.loss);
         }
-        interval_samples += r.effective_batch();
+        throughput.add(r.effective_batch());
         bar.inc(1);
         if s % r.log_every == 0 || s == r.max_steps {
             let mut rec = state.interval.take(s, lr, state.skipped_nonfinite);
-            rec.samples_per_s =
-                interval_samples as f64 / interval_t.elapsed().as_secs_f64().max(1e-9);
+            rec.samples_per_s = throughput.take_rate();
             rec.elapsed_s = elapsed0 + t_start.elapsed().as_secs_f64();
             let rec = VaeTrainRecord::from_interval(&rec);
             let msg = format!(
@@ -262,8 +261,6 @@ pub fn train_vae(
                 tracing::info!("step {s}: {msg}");
             }
             log.append(&rec)?;
-            interval_t = Instant::now();
-            interval_samples = 0;
         }
         let val_now = (r.validation.every > 0 && s % r.validation.every == 0) || s == r.max_steps;
         if val_now {
