@@ -157,8 +157,13 @@ mod tests {
                 batch_at(c)
             });
             feed.take(0).unwrap();
-            std::thread::sleep(std::time::Duration::from_millis(200));
-            // One taken, one waiting in the channel, one built and blocked on the send.
+            // One taken, one waiting in the channel, one built and blocked on the send: wait
+            // until the thread got that far (however loaded the machine), then check it stays.
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+            while built.load(Ordering::SeqCst) < 3 && std::time::Instant::now() < deadline {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
             assert_eq!(built.load(Ordering::SeqCst), 3);
         });
     }
