@@ -1,17 +1,23 @@
 //! CPU f32 fast path for the VAE's per-frame convolutions (3D causal convs and the 2D convs of
 //! the up/down samplers): im2col of a band of output rows with whole-row memcpys, then one
 //! GEMM `[C_out, K] x [K, pixels]` straight into the output, bias pre-filled; bands of all frames
-//! are spread over the worker threads. candle 0.11's CPU conv2d builds its im2col one element at
+//! are spread over the worker threads; small "same" convs take the bit-identical direct kernel of
+//! `conv_direct.rs` instead. candle 0.11's CPU conv2d builds its im2col one element at
 //! a time and spent ~70% of a decode there (perf), hence this kernel. Other devices/dtypes use
 //! candle's conv2d. Inference only: the result is not tracked for backprop, so `layers.rs` calls
 //! these kernels only when no input or weight tracks gradients.
 
+use super::conv_direct::{forward_rows, pad_planes, Geometry};
 use candle_core::{DType, Device, Storage, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 /// im2col band budget per thread, in f32 elements (8 MiB: fits the L2+L3 of one core's share).
 const COL_BUDGET: usize = 1 << 21;
+
+/// Output pixels per task of the direct kernel: enough work per task to hide the hand-off,
+/// enough tasks to keep the threads of a small frame busy.
+const DIRECT_BAND_PIXELS: usize = 2048;
 
 /// A convolution over frames: `[B, T_in, C, H, W]` -> `[B, T_in - k_t + 1, C_out, H_out, W_out]`
 /// (temporal taps over consecutive frames, spatial zero padding, no time padding).
@@ -27,6 +33,8 @@ pub struct CpuFrameConv {
     kw: usize,
     stride: usize,
     pad: usize,
+    /// The direct kernel of `conv_direct.rs` where it applies (`false`: im2col + GEMM always).
+    direct: bool,
 }
 
 pub(crate) struct SendPtr(pub(crate) *mut f32);
@@ -67,7 +75,37 @@ impl CpuFrameConv {
             kw,
             stride,
             pad,
+            direct: true,
         }))
+    }
+
+    /// Chooses whether the direct kernel may run (it is bit-identical to im2col + GEMM).
+    pub(crate) fn with_direct(mut self, direct: bool) -> Self {
+        self.direct = direct;
+        self
+    }
+
+    /// Input channels.
+    pub(crate) fn channels(&self) -> usize {
+        self.c
+    }
+
+    /// Temporal kernel size (input frames per output frame).
+    pub(crate) fn temporal_taps(&self) -> usize {
+        self.kt
+    }
+
+    /// The output shape `[B, T - k_t + 1, C_out, H_out, W_out]` of `[B, T, C, H, W]` input.
+    pub(crate) fn output_shape(
+        &self,
+        b: usize,
+        t: usize,
+        h: usize,
+        w: usize,
+    ) -> candle_core::Shape {
+        let ho = (h + 2 * self.pad - self.kh) / self.stride + 1;
+        let wo = (w + 2 * self.pad - self.kw) / self.stride + 1;
+        (b, t + 1 - self.kt, self.co, ho, wo).into()
     }
 
     /// Whether `x` can take this path (CPU, f32).
@@ -123,8 +161,6 @@ impl CpuFrameConv {
                 _ => candle_core::bail!("frame conv: CPU tensor expected"),
             }
         }
-        let plane_out = ho * wo;
-        let frame_out = self.co * plane_out;
         let res = match residual {
             Some(r) => {
                 if r.dims() != [b, t_out, self.co, ho, wo] {
@@ -137,10 +173,29 @@ impl CpuFrameConv {
             }
             None => None,
         };
+        let out = self.forward_slices(&slices, (b, c, h, w), res.as_deref());
+        drop(guards);
+        Tensor::from_vec(out, (b, t_out, self.co, ho, wo), &Device::Cpu)
+    }
+
+    /// The conv over frame-major `[B, T_i, C, H, W]` data `parts` (`(data, T_i)`, concatenated
+    /// along T; shapes checked by the caller), plus `residual` of the output's shape.
+    pub(crate) fn forward_slices(
+        &self,
+        slices: &[(&[f32], usize)],
+        (b, c, h, w): (usize, usize, usize, usize),
+        res: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let tp: usize = slices.iter().map(|s| s.1).sum();
+        let ho = (h + 2 * self.pad - self.kh) / self.stride + 1;
+        let wo = (w + 2 * self.pad - self.kw) / self.stride + 1;
+        let t_out = tp - self.kt + 1;
+        let plane_out = ho * wo;
+        let frame_out = self.co * plane_out;
         let frame_in = c * h * w;
         // Frame `f` (of the virtual concatenation) of sample `bi`.
         let frame = |bi: usize, mut f: usize| -> &[f32] {
-            for &(data, pt) in &slices {
+            for &(data, pt) in slices {
                 if f < pt {
                     return &data[(bi * pt + f) * frame_in..][..frame_in];
                 }
@@ -149,6 +204,10 @@ impl CpuFrameConv {
             unreachable!("frame index checked against tp")
         };
         let k = self.kt * self.c * self.kh * self.kw;
+        let geo = self.geometry(h, w);
+        if self.direct && geo.direct(self.stride, self.kh, self.kw) {
+            return self.forward_direct(&geo, b, tp, &frame, res);
+        }
         let rows_per_band = (COL_BUDGET / (k * wo).max(1)).clamp(1, ho);
         let n_bands = ho.div_ceil(rows_per_band);
         let mut out = vec![0f32; b * t_out * frame_out];
@@ -202,8 +261,73 @@ impl CpuFrameConv {
                 );
             }
         });
-        drop(guards);
-        Tensor::from_vec(out, (b, t_out, self.co, ho, wo), &Device::Cpu)
+        out
+    }
+
+    /// The shape seen by the direct kernels (`conv_direct.rs`), for `h × w` input frames.
+    pub(crate) fn geometry(&self, h: usize, w: usize) -> Geometry {
+        Geometry {
+            c: self.c,
+            co: self.co,
+            kt: self.kt,
+            k: self.kh,
+            pad: self.pad,
+            h,
+            w,
+        }
+    }
+
+    /// The forward through the direct kernel: every input frame zero-padded once, then bands of
+    /// output rows over the worker threads, as the GEMM path.
+    fn forward_direct<'a>(
+        &self,
+        geo: &Geometry,
+        b: usize,
+        tp: usize,
+        frame: &(dyn Fn(usize, usize) -> &'a [f32] + Sync),
+        res: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let (h, w) = (geo.h, geo.w);
+        let pf = geo.padded_frame();
+        let mut padded = vec![0f32; b * tp * pf];
+        for (i, dst) in padded.chunks_exact_mut(pf).enumerate() {
+            pad_planes(frame(i / tp, i % tp), h, w, self.pad, dst);
+        }
+        let offs = geo.tap_offsets();
+        let t_out = tp - self.kt + 1;
+        let plane_out = h * w;
+        let frame_out = self.co * plane_out;
+        let rows_per_band = (DIRECT_BAND_PIXELS / w).clamp(1, h);
+        let n_bands = h.div_ceil(rows_per_band);
+        let mut out = vec![0f32; b * t_out * frame_out];
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        par_tasks(b * t_out * n_bands, 0, |task, _| {
+            let band = task % n_bands;
+            let fo = task / n_bands;
+            let (bi, ti) = (fo / t_out, fo % t_out);
+            let y0 = band * rows_per_band;
+            let y1 = (y0 + rows_per_band).min(h);
+            // SAFETY: this task owns rows y0..y1 of every channel of output frame `fo`; the
+            // padded frames ti..ti + k_t of sample bi hold every tap of those rows.
+            unsafe {
+                let dst = out_ptr.get().add(fo * frame_out);
+                for co in 0..self.co {
+                    let at = co * plane_out + y0 * w;
+                    let row = std::slice::from_raw_parts_mut(dst.add(at), (y1 - y0) * w);
+                    match res {
+                        Some(r) => {
+                            let rr = &r[fo * frame_out + at..][..row.len()];
+                            let bv = self.bias[co];
+                            row.iter_mut().zip(rr).for_each(|(d, &x)| *d = x + bv);
+                        }
+                        None => row.fill(self.bias[co]),
+                    }
+                }
+                let src = padded.as_ptr().add((bi * tp + ti) * pf);
+                forward_rows(geo, &self.w, &offs, src, y0, y1, dst, plane_out);
+            }
+        });
+        out
     }
 
     /// Rows `(k_t, c, k_h, k_w)` x pixels of output rows `y0..y1`; `srcs` are the `k_t` input
@@ -325,20 +449,34 @@ impl CpuFrameConv {
 }
 
 /// Runs `f(task, scratch)` for every task index on rayon's worker pool (candle's thread count),
-/// each worker with its own zeroed scratch buffer of `scratch_len` floats. The pool's threads
-/// persist: spawning OS threads per call cost ~1000 thread starts per second in VAE training.
+/// each worker with a scratch buffer of `scratch_len` floats that `f` must write before reading
+/// (it holds an earlier call's data). The pool's threads persist: spawning OS threads per call
+/// cost ~1000 thread starts per second in VAE training; the scratch persists per thread, as a
+/// fresh zeroed buffer per call cost page faults and a memset of megabytes per conv.
 pub(crate) fn par_tasks(n_tasks: usize, scratch_len: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
     let threads = candle_core::utils::get_num_threads().clamp(1, n_tasks.max(1));
     let next = AtomicUsize::new(0);
-    let work = || {
-        let mut scratch = vec![0f32; scratch_len];
-        loop {
-            let task = next.fetch_add(1, Ordering::Relaxed);
-            if task >= n_tasks {
-                break;
-            }
-            f(task, &mut scratch);
+    let run = |scratch: &mut [f32]| loop {
+        let task = next.fetch_add(1, Ordering::Relaxed);
+        if task >= n_tasks {
+            break;
         }
+        f(task, scratch);
+    };
+    let work = || {
+        SCRATCH.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut buf) => {
+                if buf.len() < scratch_len {
+                    buf.resize(scratch_len, 0.0);
+                }
+                run(&mut buf[..scratch_len]);
+            }
+            // A nested call on this thread: a buffer of its own.
+            Err(_) => run(&mut vec![0f32; scratch_len]),
+        })
     };
     if threads == 1 {
         work();

@@ -15,6 +15,7 @@
 pub mod coders;
 pub mod config;
 pub mod conv;
+pub(crate) mod conv_direct;
 pub mod conv_train;
 pub mod distribution;
 pub mod latents;
