@@ -30,12 +30,14 @@ pub(crate) struct Geometry {
 }
 
 impl Geometry {
-    /// Whether the direct kernels compute exactly what the im2col + GEMM path does: stride 1,
+    /// Whether the direct kernels run and compute exactly what the im2col + GEMM path does: an
+    /// x86-64 machine with AVX2 + FMA (elsewhere gemm's own kernels may round differently), stride 1,
     /// "same" padding, one GEMM depth block, and none of the GEMM's special small paths
     /// (`gevv` for depth <= 2, `gemv` for one output channel, one-pixel outputs).
     pub fn direct(&self, stride: usize, kh: usize, kw: usize) -> bool {
         let depth = self.kt * self.c * self.k * self.k;
-        stride == 1
+        kernels_available()
+            && stride == 1
             && kh == kw
             && kh == self.k
             && self.k == 2 * self.pad + 1
@@ -117,38 +119,11 @@ pub(crate) unsafe fn forward_rows(
     plane_out: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if simd::available() {
-        return simd::forward_rows(g, wk, offs, src, y0, y1, dst, plane_out);
-    }
-    forward_rows_scalar(g, wk, offs, src, y0, y1, dst, plane_out)
-}
-
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-unsafe fn forward_rows_scalar(
-    g: &Geometry,
-    wk: &[f32],
-    offs: &[usize],
-    src: *const f32,
-    y0: usize,
-    y1: usize,
-    dst: *mut f32,
-    plane_out: usize,
-) {
-    let (k, wp) = (g.depth(), g.wp());
-    for y in y0..y1 {
-        for co in 0..g.co {
-            let wrow = &wk[co * k..][..k];
-            for x in 0..g.w {
-                let base = src.add(y * wp + x);
-                let mut acc = 0f32;
-                for (&wv, &o) in wrow.iter().zip(offs) {
-                    acc = (*base.add(o)).mul_add(wv, acc);
-                }
-                let d = dst.add(co * plane_out + y * g.w + x);
-                *d += acc;
-            }
-        }
+    simd::forward_rows(g, wk, offs, src, y0, y1, dst, plane_out);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, wk, offs, src, y0, y1, dst, plane_out);
+        unreachable!("the direct kernels run on x86-64 only (Geometry::direct)");
     }
 }
 
@@ -160,17 +135,27 @@ pub(crate) fn input_grad_frame(g: &Geometry, wk: &[f32], gp: &[f32], dx: &mut [f
     let frame_in = g.c * g.h * g.w;
     assert!(gp.len() >= g.co * g.hp() * g.wp() && dx.len() >= g.kt * frame_in);
     assert!(wk.len() >= g.co * g.depth());
-    // SAFETY: every index below stays inside the planes asserted above.
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: every index below stays inside the planes asserted above; AVX2 + FMA were
+    // detected by `Geometry::direct`.
     unsafe {
-        #[cfg(target_arch = "x86_64")]
-        if simd::available() {
-            return simd::input_grad_frame(g, wk, gp.as_ptr(), dx.as_mut_ptr());
-        }
-        input_grad_scalar(g, wk, gp.as_ptr(), dx.as_mut_ptr(), 0, 0..g.c)
+        simd::input_grad_frame(g, wk, gp.as_ptr(), dx.as_mut_ptr())
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("the direct kernels run on x86-64 only (Geometry::direct)");
 }
 
-/// Scalar input gradient of channels `cis` for pixels `x0..W` of every row.
+/// Whether this machine runs the direct kernels (x86-64 with AVX2 + FMA).
+pub(crate) fn kernels_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return simd::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Scalar input gradient of channels `cis` for pixels `x0..W` of every row (the SIMD kernel's
+/// tail; inlined into its AVX2 + FMA context, so `mul_add` is one FMA).
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn input_grad_scalar(
     g: &Geometry,
@@ -221,8 +206,8 @@ pub(crate) fn weight_grad_block(
     #[cfg(target_arch = "x86_64")]
     {
         let (m, n, depth) = (g.depth(), g.co, g.h * g.w);
-        let ok = simd::gemm_runs_avx2()
-            && g.direct(stride, kh, kw)
+        let ok = g.direct(stride, kh, kw)
+            && simd::gemm_runs_avx2()
             && n.is_multiple_of(8)
             && m * n > 16 * 16
             && depth >= 3;
@@ -547,6 +532,10 @@ mod tests {
     /// and with the frames split over two parts (the causal cache's layout).
     #[test]
     fn direct_forward_is_bit_identical_to_im2col_gemm() {
+        if !kernels_available() {
+            eprintln!("no AVX2 + FMA here: the direct kernels do not run");
+            return;
+        }
         let dev = Device::Cpu;
         for (c, co, kt, k, pad, h, w) in SHAPES {
             let g = Geometry {

@@ -320,6 +320,10 @@ mod tests {
     /// The direct ∂X and ∂W kernels give the im2col + GEMM gradients bit for bit.
     #[test]
     fn direct_backward_is_bit_identical_to_im2col_gemm() {
+        if !super::super::conv_direct::kernels_available() {
+            eprintln!("no AVX2 + FMA here: the direct kernels do not run");
+            return;
+        }
         let dev = Device::Cpu;
         let bits = |t: &Tensor| -> Vec<u32> {
             let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
