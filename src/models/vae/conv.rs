@@ -95,6 +95,14 @@ impl CpuFrameConv {
         self.kt
     }
 
+    /// `(H_out, W_out)` of `h × w` input frames.
+    fn output_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        (
+            (h + 2 * self.pad - self.kh) / self.stride + 1,
+            (w + 2 * self.pad - self.kw) / self.stride + 1,
+        )
+    }
+
     /// The output shape `[B, T - k_t + 1, C_out, H_out, W_out]` of `[B, T, C, H, W]` input.
     pub(crate) fn output_shape(
         &self,
@@ -103,8 +111,7 @@ impl CpuFrameConv {
         h: usize,
         w: usize,
     ) -> candle_core::Shape {
-        let ho = (h + 2 * self.pad - self.kh) / self.stride + 1;
-        let wo = (w + 2 * self.pad - self.kw) / self.stride + 1;
+        let (ho, wo) = self.output_hw(h, w);
         (b, t + 1 - self.kt, self.co, ho, wo).into()
     }
 
@@ -144,8 +151,7 @@ impl CpuFrameConv {
                 self.kt
             );
         }
-        let ho = (h + 2 * self.pad - self.kh) / self.stride + 1;
-        let wo = (w + 2 * self.pad - self.kw) / self.stride + 1;
+        let (ho, wo) = self.output_hw(h, w);
         let t_out = tp - self.kt + 1;
         let conts = parts
             .iter()
@@ -187,8 +193,7 @@ impl CpuFrameConv {
         res: Option<&[f32]>,
     ) -> Vec<f32> {
         let tp: usize = slices.iter().map(|s| s.1).sum();
-        let ho = (h + 2 * self.pad - self.kh) / self.stride + 1;
-        let wo = (w + 2 * self.pad - self.kw) / self.stride + 1;
+        let (ho, wo) = self.output_hw(h, w);
         let t_out = tp - self.kt + 1;
         let plane_out = ho * wo;
         let frame_out = self.co * plane_out;
@@ -227,17 +232,7 @@ impl CpuFrameConv {
             unsafe {
                 let base = fo * frame_out + y0 * wo;
                 let dst = out_ptr.get().add(base);
-                for co in 0..self.co {
-                    let row = std::slice::from_raw_parts_mut(dst.add(co * plane_out), p);
-                    match &res {
-                        Some(r) => {
-                            let rr = &r[base + co * plane_out..][..p];
-                            let bv = self.bias[co];
-                            row.iter_mut().zip(rr).for_each(|(d, &x)| *d = x + bv);
-                        }
-                        None => row.fill(self.bias[co]),
-                    }
-                }
+                self.prefill(dst, res.map(|r| &r[base..]), plane_out, p);
                 gemm::gemm(
                     self.co,
                     p,
@@ -262,6 +257,32 @@ impl CpuFrameConv {
             }
         });
         out
+    }
+
+    /// Fills `len` outputs of every channel plane (`plane_out` apart from `dst`) with the bias,
+    /// or with `res` (laid out like `dst`) + bias: the destination the GEMM / direct kernel adds
+    /// the conv onto.
+    ///
+    /// # Safety
+    /// `dst` must hold `C_out` planes of `len` writable outputs, `plane_out` apart, owned by the
+    /// caller.
+    unsafe fn prefill(&self, dst: *mut f32, res: Option<&[f32]>, plane_out: usize, len: usize) {
+        for co in 0..self.co {
+            let row = std::slice::from_raw_parts_mut(dst.add(co * plane_out), len);
+            let bv = self.bias[co];
+            match res {
+                Some(r) => {
+                    let rr = &r[co * plane_out..][..len];
+                    row.iter_mut().zip(rr).for_each(|(d, &x)| *d = x + bv);
+                }
+                None => row.fill(bv),
+            }
+        }
+    }
+
+    /// `W` as `[C_out, K]`, K ordered (k_t, C_in, k_h, k_w): im2col's row order.
+    pub(crate) fn weights(&self) -> &[f32] {
+        &self.w
     }
 
     /// The shape seen by the direct kernels (`conv_direct.rs`), for `h × w` input frames.
@@ -311,18 +332,13 @@ impl CpuFrameConv {
             // padded frames ti..ti + k_t of sample bi hold every tap of those rows.
             unsafe {
                 let dst = out_ptr.get().add(fo * frame_out);
-                for co in 0..self.co {
-                    let at = co * plane_out + y0 * w;
-                    let row = std::slice::from_raw_parts_mut(dst.add(at), (y1 - y0) * w);
-                    match res {
-                        Some(r) => {
-                            let rr = &r[fo * frame_out + at..][..row.len()];
-                            let bv = self.bias[co];
-                            row.iter_mut().zip(rr).for_each(|(d, &x)| *d = x + bv);
-                        }
-                        None => row.fill(self.bias[co]),
-                    }
-                }
+                let base = fo * frame_out + y0 * w;
+                self.prefill(
+                    dst.add(y0 * w),
+                    res.map(|r| &r[base..]),
+                    plane_out,
+                    (y1 - y0) * w,
+                );
                 let src = padded.as_ptr().add((bi * tp + ti) * pf);
                 forward_rows(geo, &self.w, &offs, src, y0, y1, dst, plane_out);
             }

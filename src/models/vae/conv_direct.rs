@@ -153,22 +153,15 @@ pub(crate) fn kernels_available() -> bool {
     false
 }
 
-/// Scalar input gradient of channels `cis` for pixels `x0..W` of every row (the SIMD kernel's
+/// Scalar input gradient of every channel for pixels `x0..W` of every row (the SIMD kernel's
 /// tail; inlined into its AVX2 + FMA context, so `mul_add` is one FMA).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn input_grad_scalar(
-    g: &Geometry,
-    wk: &[f32],
-    gp: *const f32,
-    dx: *mut f32,
-    x0: usize,
-    cis: std::ops::Range<usize>,
-) {
+unsafe fn input_grad_scalar(g: &Geometry, wk: &[f32], gp: *const f32, dx: *mut f32, x0: usize) {
     let (k, kk, p2) = (g.depth(), g.k * g.k, 2 * g.pad);
     let (wp, gplane) = (g.wp(), g.hp() * g.wp());
     for t in 0..g.kt {
-        for ci in cis.clone() {
+        for ci in 0..g.c {
             let r0 = (t * g.c + ci) * kk;
             for y in 0..g.h {
                 for x in x0..g.w {
@@ -504,7 +497,7 @@ mod simd {
         }
         if xv < g.w {
             // The last `W mod 8` pixels of every row, scalar, same order.
-            super::input_grad_scalar(g, wk, gp, dx, xv, 0..g.c);
+            super::input_grad_scalar(g, wk, gp, dx, xv);
         }
     }
 }
@@ -532,8 +525,8 @@ mod tests {
     /// and with the frames split over two parts (the causal cache's layout).
     #[test]
     fn direct_forward_is_bit_identical_to_im2col_gemm() {
+        // Without AVX2 + FMA the direct kernels do not run: nothing to compare.
         if !kernels_available() {
-            eprintln!("no AVX2 + FMA here: the direct kernels do not run");
             return;
         }
         let dev = Device::Cpu;

@@ -112,11 +112,7 @@ impl CustomOp3 for FrameConvOp {
             _ => candle_core::bail!("frame conv (train): CPU tensors expected"),
         };
         // W as [C_out, K] with K ordered (k_t, C, k_h, k_w), im2col's row order.
-        let wk = w
-            .permute((0, 2, 1, 3, 4))?
-            .contiguous()?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let wk = conv.weights();
         let mut dx = vec![0f32; xd.len()];
         let mut dw = vec![0f32; b * co * k];
         let (dxp, dwp) = (SendPtr(dx.as_mut_ptr()), SendPtr(dw.as_mut_ptr()));
@@ -171,9 +167,9 @@ impl CustomOp3 for FrameConvOp {
                 let dxf = &mut dxs[ti * frame_in..];
                 if direct_dx {
                     pad_planes(g, ho, wo, geo.pad, xbuf);
-                    input_grad_frame(&geo, &wk, xbuf, dxf);
+                    input_grad_frame(&geo, wk, xbuf, dxf);
                 } else {
-                    col_grad_gemm(&wk, g, co, k, p, xbuf);
+                    col_grad_gemm(wk, g, co, k, p, xbuf);
                     conv.col2im(xbuf, h, wd, wo, ho, dxf);
                 }
             }
@@ -320,8 +316,8 @@ mod tests {
     /// The direct ∂X and ∂W kernels give the im2col + GEMM gradients bit for bit.
     #[test]
     fn direct_backward_is_bit_identical_to_im2col_gemm() {
+        // Without AVX2 + FMA the direct kernels do not run: nothing to compare.
         if !super::super::conv_direct::kernels_available() {
-            eprintln!("no AVX2 + FMA here: the direct kernels do not run");
             return;
         }
         let dev = Device::Cpu;
